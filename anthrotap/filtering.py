@@ -1,0 +1,130 @@
+"""Optical-flow filtering of pseudo-labelled tracks (Sec. C of the AnthroTAP paper).
+
+Works on one video: tracks (N, T, 2) xy pixels, masks (N, T), and dense forward/backward flows
+(T-1, H, W, 2) with flow[..., 0] = dx and flow[..., 1] = dy. Transition t goes from frame t to
+frame t+1. For every transition:
+
+    xi    = f(F_{t->t+1}, x_t)                   forward flow at the track position
+    zeta  = f(F_{t+1->t}, x_t + xi)              backward flow at the flow-warped position
+    c_t   = ||xi + zeta|| < delta_cons           flow is reliable (both samples inside the image)
+    dH    = x_{t+1} - x_t                        motion of the mesh-derived track
+    L     = min(||dH||, ||xi||) + eps_norm
+    e_t   = ||dH / L - xi / L|| > tau_dist       transition is erroneous
+
+A transition exists only where the point is tracked at t and t+1; ``e`` and ``c`` are False where
+it does not. Per track, R = sum(e * v_t * c) / (sum(v_t * c) + eps_ratio) over existing
+transitions; the track is rejected iff R > tau_ratio. In kept tracks, transitions with e = 1 are
+invalid for training.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ._checks import as_array
+from .sampling import bilinear_sample
+
+__all__ = ["FilterParams", "FilterResult", "filter_tracks", "training_visibility"]
+
+
+class FilterParams(BaseModel):
+    """Thresholds of the flow filter (defaults chosen on the synthetic benchmark, docs/label_quality.md)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    delta_cons: float = Field(1.0, gt=0, description="forward-backward consistency threshold, pixels")
+    tau_dist: float = Field(1.0, gt=0, description="threshold on the normalised displacement difference")
+    tau_ratio: float = Field(0.3, ge=0, le=1, description="largest share of erroneous transitions in a kept track")
+    eps_norm: float = Field(0.5, gt=0, description="added to the shorter displacement length, pixels")
+    eps_ratio: float = Field(1e-6, gt=0, description="stabiliser of the ratio R")
+
+
+class FilterResult(NamedTuple):
+    """Outcome of :func:`filter_tracks` (N tracks, T frames)."""
+
+    reliable: np.ndarray  #: (N, T-1) bool, c: the flow at the point passes forward-backward check
+    erroneous: np.ndarray  #: (N, T-1) bool, e: mesh motion disagrees with the flow
+    ratio: np.ndarray  #: (N,) float64, R: share of erroneous visible, reliable transitions
+    keep: np.ndarray  #: (N,) bool, R <= tau_ratio
+    valid_transition: np.ndarray  #: (N, T-1) bool, existing transition of a kept track with e = 0
+    exists: np.ndarray  #: (N, T-1) bool, tracked at t and t+1
+
+
+def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterParams | None = None) -> FilterResult:
+    """Flag erroneous transitions and reject unreliable tracks with optical flow.
+
+    Parameters
+    ----------
+    tracks : (N, T, 2) float
+        Pixel xy of every track; values where ``tracked`` is False are ignored (may be NaN).
+    tracked : (N, T) bool
+        The person (and so the point) has a mesh in frame t.
+    visible : (N, T) bool
+        Ray-casting visibility v.
+    flow_fwd : (T-1, H, W, 2) float
+        F_{t->t+1}.
+    flow_bwd : (T-1, H, W, 2) float
+        F_{t+1->t}.
+    params : FilterParams, optional
+
+    Returns
+    -------
+    FilterResult
+    """
+    params = params or FilterParams()
+    dims: dict = {}
+    X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float64)
+    tracked = as_array(tracked, "tracked", "N,T", dims).astype(bool)
+    visible = as_array(visible, "visible", "N,T", dims).astype(bool)
+    N, T = dims["N"], dims["T"]
+    dims["S"] = T - 1
+    fwd = as_array(flow_fwd, "flow_fwd", "S,H,W,2", dims)
+    bwd = as_array(flow_bwd, "flow_bwd", "S,H,W,2", dims)
+
+    tracked = tracked & np.isfinite(X).all(axis=-1)
+    exists = tracked[:, :-1] & tracked[:, 1:]
+    reliable = np.zeros((N, max(T - 1, 0)), bool)
+    erroneous = np.zeros((N, max(T - 1, 0)), bool)
+    for t in range(T - 1):  # one frame pair at a time: bounded memory, vectorised over tracks
+        rows = np.flatnonzero(exists[:, t])
+        if rows.size == 0:
+            continue
+        x_t = X[rows, t]
+        xi, inside_fwd = bilinear_sample(fwd[t], x_t)
+        zeta, inside_bwd = bilinear_sample(bwd[t], x_t + xi)
+        consistent = np.linalg.norm(xi + zeta, axis=1) < params.delta_cons
+        reliable[rows, t] = inside_fwd & inside_bwd & consistent
+        d_hmr = X[rows, t + 1] - x_t
+        length = np.minimum(np.linalg.norm(d_hmr, axis=1), np.linalg.norm(xi, axis=1)) + params.eps_norm
+        erroneous[rows, t] = np.linalg.norm((d_hmr - xi) / length[:, None], axis=1) > params.tau_dist
+
+    counted = exists & visible[:, :-1] & reliable
+    ratio = (erroneous & counted).sum(axis=1) / (counted.sum(axis=1) + params.eps_ratio)
+    keep = ratio <= params.tau_ratio
+    valid = exists & keep[:, None] & ~erroneous
+    return FilterResult(reliable, erroneous, ratio, keep, valid, exists)
+
+
+def training_visibility(result: FilterResult, tracked, visible) -> np.ndarray:
+    """Per-frame label mask for the training export.
+
+    A frame is labelled visible iff the point is tracked and ray-cast visible there, its track
+    is kept, and no existing transition touching the frame (t-1 -> t or t -> t+1) is erroneous.
+
+    Parameters
+    ----------
+    result : FilterResult
+    tracked, visible : (N, T) bool
+
+    Returns
+    -------
+    label_visible : (N, T) bool
+    """
+    tracked = np.asarray(tracked, bool)
+    visible = np.asarray(visible, bool)
+    bad = result.exists & result.erroneous
+    touched = np.zeros_like(visible)
+    touched[:, :-1] |= bad
+    touched[:, 1:] |= bad
+    return tracked & visible & result.keep[:, None] & ~touched
