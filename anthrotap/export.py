@@ -1,0 +1,201 @@
+"""Export of pseudo-labels in the formats point-tracking trainers read, and overlay videos.
+
+Inside the library tracks are points-major (N, T, 2) xy pixels with (N, T) visibility. The
+AnthroTAP / LocoTrack training ``.npy`` is frames-major (T, N, 2) with ``occlusion`` True where a
+point is occluded or filtered out; conversion happens only here.
+"""
+
+import pickle
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ._checks import as_array
+from .errors import InputError
+
+__all__ = [
+    "ExportConfig",
+    "select_trainable_tracks",
+    "training_record",
+    "save_training_npy",
+    "load_training_npy",
+    "tapvid_entry",
+    "save_tapvid_pickle",
+    "write_overlay_video",
+    "draw_overlay",
+]
+
+#: Fewest frames a video needs for the reference loader (48-frame windows at dilation 2).
+MIN_TRAINING_FRAMES = 95
+
+
+class ExportConfig(BaseModel):
+    """Export stage settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min_visible_frames: int = Field(4, ge=1, description="drop tracks with fewer labelled-visible frames")
+    tapvid_pickle: bool = Field(False, description="also write a TAP-Vid style pickle")
+    overlay: bool = Field(True, description="write an overlay video of the kept tracks")
+    overlay_tracks: int = Field(300, ge=1, description="tracks drawn in the overlay")
+    overlay_trail: int = Field(8, ge=0, description="trail length in frames")
+
+
+def select_trainable_tracks(label_visible, min_visible_frames: int = 4) -> np.ndarray:
+    """(N,) bool: tracks with at least ``min_visible_frames`` labelled-visible frames."""
+    return np.asarray(label_visible, bool).sum(axis=1) >= min_visible_frames
+
+
+def training_record(tracks, label_visible, size_hw, video_path: str) -> dict:
+    """The dict stored in an AnthroTAP training ``.npy``.
+
+    Parameters
+    ----------
+    tracks : (N, T, 2) float, pixel xy (NaN allowed where not labelled)
+    label_visible : (N, T) bool, True where the label may be trained on as visible
+    size_hw : (int, int)
+    video_path : str, relative to the data root
+
+    Returns
+    -------
+    dict: tracks (T, N, 2) float32 finite, occlusion (T, N) bool, video_size (h, w), video_path
+    """
+    dims: dict = {}
+    X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float32).copy()
+    vis = as_array(label_visible, "label_visible", "N,T", dims).astype(bool)
+    finite = np.isfinite(X).all(axis=-1)
+    vis = vis & finite
+    X = _fill_gaps(X, finite)
+    return {
+        "tracks": np.ascontiguousarray(X.transpose(1, 0, 2)),
+        "occlusion": np.ascontiguousarray(~vis.T),
+        "video_size": (int(size_hw[0]), int(size_hw[1])),
+        "video_path": str(video_path),
+    }
+
+
+def _fill_gaps(X: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    """Replace non-finite positions by the nearest finite one of the same track (0 if none)."""
+    N, T, _ = X.shape
+    idx = np.where(finite, np.arange(T)[None], -1)
+    prev = np.maximum.accumulate(idx, axis=1)
+    nxt = np.where(finite, np.arange(T)[None], T)
+    nxt = np.minimum.accumulate(nxt[:, ::-1], axis=1)[:, ::-1]
+    src = np.where(prev >= 0, prev, nxt)
+    rows = np.arange(N)[:, None]
+    filled = np.where((src < T)[..., None], X[rows, np.clip(src, 0, T - 1)], 0.0)
+    return filled.astype(np.float32)
+
+
+def save_training_npy(path, record: dict) -> Path:
+    """Write ``record`` with ``np.save`` (the reference loader reads it with allow_pickle)."""
+    if not np.isfinite(record["tracks"]).all():
+        raise InputError(f"{path}: refusing to write non-finite track positions")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as fh:
+        np.save(fh, record, allow_pickle=True)
+    tmp.replace(path)
+    return path
+
+
+def load_training_npy(path) -> dict:
+    """Read a training ``.npy`` written by :func:`save_training_npy` (trusted local file)."""
+    return np.load(path, allow_pickle=True).item()
+
+
+def tapvid_entry(video, tracks, label_visible) -> dict:
+    """One TAP-Vid pickle entry.
+
+    Parameters
+    ----------
+    video : (T, H, W, 3) uint8 RGB
+    tracks : (N, T, 2) float, pixel xy
+    label_visible : (N, T) bool
+
+    Returns
+    -------
+    dict: video (T, H, W, 3) uint8, points (N, T, 2) float32 in [0, 1], occluded (N, T) bool
+    """
+    dims: dict = {}
+    video = as_array(video, "video", "T,H,W,3", dims)
+    X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float64)
+    vis = as_array(label_visible, "label_visible", "N,T", dims).astype(bool)
+    finite = np.isfinite(X).all(axis=-1)
+    X = _fill_gaps(X.astype(np.float32), finite).astype(np.float64)
+    H, W = dims["H"], dims["W"]
+    # raster (pixel centres at integers) -> TAP-Vid's [0, 1] with pixel edges at 0 and 1
+    points = (X + 0.5) / np.array([W, H])
+    return {"video": video.astype(np.uint8), "points": points.astype(np.float32), "occluded": ~(vis & finite)}
+
+
+def save_tapvid_pickle(path, entries: dict) -> Path:
+    """Write {name: tapvid_entry} with pickle (a format of trusted local files)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as fh:
+        pickle.dump(entries, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(path)
+    return path
+
+
+def _colours(n: int) -> np.ndarray:
+    hue = (np.arange(n) * 0.61803398875 % 1.0 * 179).astype(np.uint8)
+    hsv = np.stack([hue, np.full(n, 220, np.uint8), np.full(n, 255, np.uint8)], -1)[None]
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
+
+
+def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.ndarray:
+    """Draw track trails up to frame ``t``: filled dots where visible, rings where occluded.
+
+    frame : (H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool (NaN positions skipped).
+    """
+    out = frame.copy()
+    radius = max(1, round(max(frame.shape[:2]) / 320))
+    t0 = max(0, t - trail)
+    for i in range(len(tracks)):  # OpenCV draws one primitive per call
+        colour = tuple(int(c) for c in colours[i])
+        for s in range(t0, t):
+            a, b = tracks[i, s], tracks[i, s + 1]
+            if visible[i, s] and visible[i, s + 1] and np.isfinite(a).all() and np.isfinite(b).all():
+                cv2.line(out, (round(a[0]), round(a[1])), (round(b[0]), round(b[1])), colour, 1, cv2.LINE_AA)
+        p = tracks[i, t]
+        if np.isfinite(p).all():
+            centre = (round(p[0]), round(p[1]))
+            cv2.circle(out, centre, radius, colour, -1 if visible[i, t] else 1, cv2.LINE_AA)
+    return out
+
+
+def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: int = 300, trail: int = 8,
+                        seed: int = 0) -> Path:
+    """Write an mp4 (``mp4v``) with kept tracks drawn over the frames.
+
+    frames : (T, H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool
+    """
+    dims: dict = {}
+    frames = as_array(frames, "frames", "T,H,W,3", dims)
+    tracks = as_array(tracks, "tracks", "N,T,2", dims)
+    visible = as_array(visible, "visible", "N,T", dims).astype(bool)
+    N = dims["N"]
+    if N > max_tracks:
+        pick = np.sort(np.random.default_rng(seed).choice(N, max_tracks, replace=False))
+        tracks, visible = tracks[pick], visible[pick]
+    colours = _colours(len(tracks))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial" + path.suffix)
+    H, W = dims["H"], dims["W"]
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+    if not writer.isOpened():
+        raise InputError(f"{path}: OpenCV cannot write mp4 video here")
+    try:
+        for t in range(dims["T"]):
+            writer.write(cv2.cvtColor(draw_overlay(frames[t], tracks, visible, t, colours, trail), cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+    tmp.replace(path)
+    return path

@@ -1,0 +1,74 @@
+"""Dense optical flow between consecutive frames with OpenCV DIS.
+
+Works on a video as frames (T, H, W, 3) uint8 RGB. Produces forward flows F_{t->t+1} and
+backward flows F_{t+1->t}, each (T-1, H, W, 2) float32 with [..., 0] = dx and [..., 1] = dy in
+pixels (pixel centres at integer coordinates): frame_t(x) ~ frame_{t+1}(x + F_{t->t+1}(x)).
+"""
+
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+__all__ = ["FlowConfig", "compute_flows", "flow_pair"]
+
+_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+class FlowConfig(BaseModel):
+    """Optical-flow stage settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    preset: Literal["ultrafast", "fast", "medium"] = Field(
+        "medium", description="OpenCV DIS preset (medium: ~0.2 px EPE, fast: ~0.4 px at 640x360)"
+    )
+    threads: int = Field(0, ge=0, description="OpenCV threads; 0 keeps OpenCV's default")
+
+
+def _gray(frame: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if frame.ndim == 3 else frame
+
+
+def flow_pair(dis, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and backward flow of one pair of grayscale frames (H, W) uint8 -> 2 x (H, W, 2) float32."""
+    fwd = dis.calc(first, second, None)
+    bwd = dis.calc(second, first, None)
+    return fwd, bwd
+
+
+def compute_flows(frames, config: FlowConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and backward DIS flow for every consecutive pair.
+
+    Parameters
+    ----------
+    frames : (T, H, W, 3) uint8 RGB, or (T, H, W) uint8 gray
+    config : FlowConfig, optional
+
+    Returns
+    -------
+    flow_fwd : (T-1, H, W, 2) float32
+    flow_bwd : (T-1, H, W, 2) float32
+    """
+    config = config or FlowConfig()
+    frames = np.asarray(frames)
+    if frames.ndim not in (3, 4) or frames.dtype != np.uint8:
+        raise ValueError(f"frames: expected (T, H, W[, 3]) uint8, got {frames.shape} {frames.dtype}")
+    T, H, W = frames.shape[:3]
+    if config.threads:
+        cv2.setNumThreads(config.threads)
+    dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
+    fwd = np.empty((max(T - 1, 0), H, W, 2), np.float32)
+    bwd = np.empty_like(fwd)
+    previous = _gray(frames[0]) if T else None
+    for t in range(T - 1):  # each frame converted once and reused by its two pairs
+        current = _gray(frames[t + 1])
+        fwd[t], bwd[t] = flow_pair(dis, previous, current)
+        previous = current
+    return fwd, bwd

@@ -1,0 +1,206 @@
+"""Video input: decode video files and folders of frames with OpenCV.
+
+A source is a video file (mp4, avi, mov, mkv, webm, ...) or a folder of frames (jpg/png, natural
+sort order: ``f2.png`` before ``f10.png``). Frames are returned as (T, H, W, 3) uint8 RGB.
+Every source has a content hash: SHA-256 streamed over the file bytes (for a folder: over each
+frame's name and bytes, in frame order), the root of all cache keys.
+"""
+
+import hashlib
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .errors import VideoError
+
+__all__ = [
+    "VIDEO_SUFFIXES",
+    "FRAME_SUFFIXES",
+    "DecodeConfig",
+    "VideoInfo",
+    "natural_key",
+    "list_frame_files",
+    "content_hash",
+    "probe",
+    "read_frames",
+]
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+FRAME_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+_HASH_BLOCK = 1 << 20
+
+
+class DecodeConfig(BaseModel):
+    """Decode stage settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    max_frames: int | None = Field(None, gt=0, description="decode at most this many frames")
+    max_side: int | None = Field(None, gt=0, description="downscale so the longer side is at most this (pixels)")
+    folder_fps: float = Field(30.0, gt=0, description="frame rate assumed for frame folders")
+
+
+class VideoInfo(BaseModel):
+    """What a source holds (before ``max_frames`` / ``max_side``)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    path: str
+    kind: str = Field(description="'file' or 'folder'")
+    fps: float
+    width: int
+    height: int
+    n_frames: int
+    content_hash: str
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders embedded numbers numerically (``f2`` < ``f10``)."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+
+
+def list_frame_files(folder) -> list[Path]:
+    """Image files of a frame folder in natural order (raises VideoError when there are none)."""
+    folder = Path(folder)
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES]
+    if not files:
+        raise VideoError(folder, f"frame folder holds no images ({', '.join(FRAME_SUFFIXES)})")
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def _hash_file(digest, path: Path) -> None:
+    with open(path, "rb") as fh:
+        while block := fh.read(_HASH_BLOCK):
+            digest.update(block)
+
+
+def content_hash(path) -> str:
+    """SHA-256 hex digest of a video file or frame folder (streamed, constant memory)."""
+    path = Path(path)
+    _check_exists(path)
+    digest = hashlib.sha256()
+    if path.is_dir():
+        for frame in list_frame_files(path):
+            digest.update(frame.name.encode() + b"\0")
+            _hash_file(digest, frame)
+    else:
+        _hash_file(digest, path)
+    return digest.hexdigest()
+
+
+def _check_exists(path: Path) -> None:
+    if not path.exists():
+        raise VideoError(path, "does not exist")
+    if path.is_file() and path.stat().st_size == 0:
+        raise VideoError(path, "is an empty file")
+
+
+def _open_capture(path: Path) -> cv2.VideoCapture:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        cap.release()
+        raise VideoError(path, "cannot be opened as a video (unreadable, truncated or not a video)")
+    return cap
+
+
+def _read_image(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise VideoError(path, "is not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def probe(path) -> VideoInfo:
+    """Frame rate, size, frame count and content hash of a source.
+
+    The frame count of a video file is the number of frames that actually decode (container
+    counts are unreliable for truncated files); this reads the whole file once.
+    """
+    path = Path(path)
+    _check_exists(path)
+    digest = content_hash(path)
+    if path.is_dir():
+        files = list_frame_files(path)
+        first = _read_image(files[0])
+        return VideoInfo(path=str(path), kind="folder", fps=DecodeConfig().folder_fps, width=first.shape[1],
+                         height=first.shape[0], n_frames=len(files), content_hash=digest)
+    cap = _open_capture(path)
+    try:
+        fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+        n, size = 0, None
+        while cap.grab():
+            if size is None:
+                ok, frame = cap.retrieve()
+                if ok:
+                    size = frame.shape[:2]
+            n += 1
+    finally:
+        cap.release()
+    if n == 0 or size is None:
+        raise VideoError(path, "has no decodable frames")
+    return VideoInfo(path=str(path), kind="file", fps=float(fps) if fps > 0 else DecodeConfig().folder_fps,
+                     width=int(size[1]), height=int(size[0]), n_frames=n, content_hash=digest)
+
+
+def _resize(frame: np.ndarray, max_side: int | None) -> np.ndarray:
+    if max_side is None or max(frame.shape[:2]) <= max_side:
+        return frame
+    scale = max_side / max(frame.shape[:2])
+    size = (max(1, round(frame.shape[1] * scale)), max(1, round(frame.shape[0] * scale)))
+    return cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+
+
+def read_frames(path, config: DecodeConfig | None = None) -> tuple[np.ndarray, float]:
+    """Decode a source.
+
+    Parameters
+    ----------
+    path : str or Path
+        Video file or frame folder.
+    config : DecodeConfig, optional
+
+    Returns
+    -------
+    frames : (T, H, W, 3) uint8 RGB
+    fps : float
+
+    Raises
+    ------
+    VideoError
+        Missing, empty, unreadable or zero-frame source; a frame folder with a broken image or
+        with frames of different sizes.
+    """
+    config = config or DecodeConfig()
+    path = Path(path)
+    _check_exists(path)
+    frames: list[np.ndarray] = []
+    limit = config.max_frames or np.inf
+    if path.is_dir():
+        fps = config.folder_fps
+        for file in list_frame_files(path):
+            if len(frames) >= limit:
+                break
+            image = _read_image(file)
+            if frames and image.shape != frames[0].shape:
+                raise VideoError(file, f"frame size {image.shape[1]}x{image.shape[0]} differs from the "
+                                       f"first frame's {frames[0].shape[1]}x{frames[0].shape[0]}")
+            frames.append(image)
+    else:
+        cap = _open_capture(path)
+        try:
+            fps = cap.get(cv2.CAP_PROP_FPS) or config.folder_fps
+            while len(frames) < limit:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                if frame.ndim == 2:
+                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        finally:
+            cap.release()
+        if not frames:
+            raise VideoError(path, "has no decodable frames")
+    return np.stack([_resize(f, config.max_side) for f in frames]), float(fps)
