@@ -44,6 +44,7 @@ def visible(
     device: str = "cpu",
     tiles: int = 32,
     dtype: str = "float64",
+    query_indices=None,
 ) -> np.ndarray:
     """Ray-cast visibility of every vertex of every person in one frame.
 
@@ -61,10 +62,12 @@ def visible(
         occluders in synthetic scenes).
     device, tiles, dtype
         Torch backend only: device, image-plane tiles per side, and "float64" or "float32".
+    query_indices : (Q,) int, optional
+        Only test these vertices of each person (occlusion still uses every triangle).
 
     Returns
     -------
-    visible : (P, V) bool
+    visible : (P, V) bool, or (P, Q) bool with ``query_indices``
     """
     dims: dict = {}
     verts = as_array(vertices, "vertices", "P,V,3", dims, dtype=np.float64)
@@ -82,7 +85,12 @@ def visible(
     if extra_triangles is not None:
         extra = as_array(extra_triangles, "extra_triangles", "K,3,3", dtype=np.float64)
         triangles = np.concatenate([triangles, extra])
-    points = verts.reshape(-1, 3)
+    if query_indices is not None:
+        query_indices = as_array(query_indices, "query_indices", "Q")
+        if query_indices.size and (query_indices.min() < 0 or query_indices.max() >= V):
+            raise ValueError(f"query_indices: expected values in [0, {V})")
+        verts = verts[:, query_indices]
+    points = verts.reshape(P * verts.shape[1], 3)
     if backend == "embree":
         blocked = _blocked_embree(points, triangles, eps_hit)
     elif backend == "torch":
@@ -90,7 +98,7 @@ def visible(
     else:
         raise ValueError(f"backend: expected 'embree' or 'torch', got {backend!r}")
     in_front = points[:, 2] > _NEAR_Z
-    return (in_front & ~blocked).reshape(P, V)
+    return (in_front & ~blocked).reshape(P, -1)
 
 
 def _blocked_embree(points: np.ndarray, triangles: np.ndarray, eps_hit: float) -> np.ndarray:

@@ -1,0 +1,95 @@
+"""Label quality of an annotation of a synthetic scene against its ground truth.
+
+Used by ``bench/label_quality.py`` and the end-to-end tests. Tracks are indexed as in
+:mod:`anthrotap.pipeline` (n = p * Q + q).
+"""
+
+import numpy as np
+
+from ..camera import in_image, project
+from ..metrics import position_accuracy, trajectory_complexity, trajectory_diversity
+from ..pipeline import Annotation
+from .scene import SyntheticScene, ground_truth_visibility
+
+__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "ERROR_PX_256"]
+
+#: A label is wrong when it is further than this from the truth at the 256-px scale.
+ERROR_PX_256 = 4.0
+
+
+class GroundTruth:
+    """True tracks (N, T, 2), visibility with and without scene occluders (N, T)."""
+
+    def __init__(self, tracks, visible, visible_people_only):
+        self.tracks = tracks
+        self.visible = visible
+        self.visible_people_only = visible_people_only
+
+    @property
+    def hidden_by_scene(self) -> np.ndarray:
+        """(N, T) bool: visible among people alone, hidden by a scene occluder."""
+        return self.visible_people_only & ~self.visible
+
+
+def ground_truth_tracks(scene: SyntheticScene, vertex_ids) -> GroundTruth:
+    """Exact tracks and visibility of the sampled vertices of every person (N = P * Q)."""
+    P, T = scene.vertices.shape[:2]
+    ids = np.asarray(vertex_ids, np.int64)
+    Q = len(ids)
+    K = scene.intrinsics
+    xy, in_front = project(scene.vertices[:, :, ids], K)
+    xy = xy.transpose(0, 2, 1, 3).reshape(P * Q, T, 2)
+    view = (in_front.transpose(0, 2, 1).reshape(P * Q, T)) & in_image(xy, K.width, K.height)
+    vis = ground_truth_visibility(scene, ids).transpose(0, 2, 1).reshape(P * Q, T) & view
+    if scene.occluders:
+        vis_people = ground_truth_visibility(scene, ids, with_occluders=False).transpose(0, 2, 1).reshape(P * Q, T) & view
+    else:
+        vis_people = vis.copy()
+    return GroundTruth(xy, vis, vis_people)
+
+
+def label_quality(annotation: Annotation, truth: GroundTruth, size_hw) -> dict:
+    """Before/after-filtering quality figures.
+
+    Returns a dict with ``before`` and ``after`` sub-dicts (visibility accuracy, delta0..delta4,
+    delta_avg, share of erroneous transitions among visible labelled transitions, complexity,
+    diversity, labelled points) and the filter's ``erroneous_removed``, ``good_kept`` and
+    ``tracks_kept`` shares.
+    """
+    proj = annotation.projected
+    H, W = size_hw
+    scale = np.array([256.0 / W, 256.0 / H])
+    err = np.linalg.norm((proj.tracks - truth.tracks) * scale, axis=-1)
+    err = np.where(np.isfinite(err), err, np.inf)
+    wrong = (err > ERROR_PX_256) | truth.hidden_by_scene  # (N, T): label wrong as a visible point
+    exists = annotation.filtered.exists
+    vis = annotation.visible
+    candidate = exists & vis[:, :-1] & vis[:, 1:]  # transitions that would train as visible pairs
+    bad = candidate & (wrong[:, :-1] | wrong[:, 1:])
+    good = candidate & ~bad & truth.visible[:, :-1] & truth.visible[:, 1:]
+    valid = annotation.filtered.valid_transition
+    kept_pairs = candidate & valid & annotation.label_visible[:, :-1] & annotation.label_visible[:, 1:]
+
+    def summary(label_vis, pairs):
+        judged = proj.tracked
+        acc = float((label_vis == truth.visible)[judged].mean()) if judged.any() else float("nan")
+        pos = position_accuracy(proj.tracks, truth.tracks, label_vis, size_hw)
+        n_pairs = int(pairs.sum())
+        return {
+            "visibility_accuracy": acc,
+            **{k: pos[k] for k in ("delta0", "delta1", "delta2", "delta3", "delta4", "delta_avg")},
+            "labelled_points": pos["count"],
+            "erroneous_share": float((pairs & bad).sum() / n_pairs) if n_pairs else float("nan"),
+            "complexity": trajectory_complexity(proj.tracks, label_vis, size_hw),
+            "diversity": trajectory_diversity(proj.tracks, label_vis, size_hw),
+        }
+
+    return {
+        "before": summary(vis, candidate),
+        "after": summary(annotation.label_visible, kept_pairs),
+        "erroneous_removed": float((bad & ~valid).sum() / bad.sum()) if bad.any() else float("nan"),
+        "good_kept": float((good & valid).sum() / good.sum()) if good.any() else float("nan"),
+        "tracks_kept": float(annotation.filtered.keep.mean()),
+        "erroneous_transitions": int(bad.sum()),
+        "good_transitions": int(good.sum()),
+    }

@@ -1,0 +1,159 @@
+"""Off-screen rendering of synthetic scenes with moderngl on EGL (Mesa llvmpipe: no GPU needed).
+
+Geometry is drawn in the camera frame with the project's pinhole convention (pixel centres at
+integer coordinates), so a vertex rendered at pixel (x, y) projects to exactly (x, y) with
+:func:`anthrotap.camera.project`. Surfaces carry a procedural 3D noise texture evaluated in
+object coordinates (the rest pose for bodies), so the texture moves with the body and optical
+flow has something to track. Frames are rendered at ``supersample`` times the size and averaged
+down (anti-aliasing).
+"""
+
+import functools
+
+import cv2
+import numpy as np
+
+from .scene import SyntheticScene, transform_points
+
+__all__ = ["render_scene", "SceneRenderer"]
+
+_VERTEX_SHADER = """
+#version 330
+uniform vec4 K;      // fx, fy, cx, cy in pixels of the render target
+uniform vec2 wh;     // render target width, height
+uniform vec2 nf;     // near, far (metres)
+in vec3 in_pos;      // camera frame: x right, y down, z forward
+in vec3 in_tex;      // object coordinates for the texture
+out vec3 v_tex;
+out vec3 v_cam;
+void main() {
+    float z = in_pos.z;
+    float u = K.x * in_pos.x / z + K.z;
+    float v = K.y * in_pos.y / z + K.w;
+    float n = nf.x, f = nf.y;
+    float zndc = (f + n) / (f - n) - 2.0 * f * n / ((f - n) * z);
+    gl_Position = vec4((2.0 * (u + 0.5) / wh.x - 1.0) * z, (1.0 - 2.0 * (v + 0.5) / wh.y) * z, zndc * z, z);
+    v_tex = in_tex;
+    v_cam = in_pos;
+}
+"""
+
+_FRAGMENT_SHADER = """
+#version 330
+uniform vec3 tint;
+uniform float freq;
+in vec3 v_tex;
+in vec3 v_cam;
+out vec4 f_col;
+float hash(vec3 p) { p = fract(p * 0.3183099 + 0.1); p *= 17.0; return fract(p.x * p.y * p.z * (p.x + p.y + p.z)); }
+float noise(vec3 x) {
+    vec3 i = floor(x); vec3 f = fract(x); f = f * f * (3.0 - 2.0 * f);
+    return mix(mix(mix(hash(i), hash(i + vec3(1, 0, 0)), f.x), mix(hash(i + vec3(0, 1, 0)), hash(i + vec3(1, 1, 0)), f.x), f.y),
+               mix(mix(hash(i + vec3(0, 0, 1)), hash(i + vec3(1, 0, 1)), f.x), mix(hash(i + vec3(0, 1, 1)), hash(i + vec3(1, 1, 1)), f.x), f.y), f.z);
+}
+float fbm(vec3 x) { float v = 0.0, a = 0.5; for (int i = 0; i < 4; i++) { v += a * noise(x); x *= 2.03; a *= 0.5; } return v; }
+void main() {
+    vec3 nrm = normalize(cross(dFdx(v_cam), dFdy(v_cam)));
+    float shade = 0.75 + 0.25 * abs(dot(nrm, normalize(v_cam)));
+    float pattern = fbm(v_tex * freq);
+    vec3 other = vec3(1.0) - tint;
+    vec3 col = mix(tint, other, smoothstep(0.35, 0.65, pattern)) * (0.55 + 0.9 * pattern);
+    f_col = vec4(clamp(col * shade, 0.0, 1.0), 1.0);
+}
+"""
+
+_NEAR, _FAR = 0.05, 100.0
+#: Texture frequencies (features per metre) of bodies and of static scene meshes.
+BODY_TEXTURE_FREQ = 28.0
+SCENE_TEXTURE_FREQ = 6.0
+
+
+@functools.lru_cache(maxsize=1)
+def _context():
+    import moderngl
+
+    return moderngl.create_context(standalone=True, backend="egl")
+
+
+class SceneRenderer:
+    """Renders frames of one scene; GL buffers are made once and positions updated per frame."""
+
+    def __init__(self, scene: SyntheticScene, rest_vertices: np.ndarray, supersample: int = 2):
+        import moderngl
+
+        self.scene = scene
+        self.ctx = ctx = _context()
+        self.K = scene.intrinsics.scaled(supersample)
+        W, H = self.K.width, self.K.height
+        self.size = (W, H)
+        self.out_size = (scene.intrinsics.width, scene.intrinsics.height)
+        self.prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self.prog["K"].value = (self.K.fx, self.K.fy, self.K.cx, self.K.cy)
+        self.prog["wh"].value = (W, H)
+        self.prog["nf"].value = (_NEAR, _FAR)
+        self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H))],
+                                   depth_attachment=ctx.depth_renderbuffer((W, H)))
+        self._moderngl = moderngl
+        faces = np.ascontiguousarray(scene.faces, np.int32)
+        self.people = []
+        for p in range(scene.vertices.shape[0]):
+            offset = np.float32(p * 7.31)  # distinct texture per person
+            self.people.append(self._mesh(scene.vertices[p, 0], rest_vertices + offset, faces))
+        self.static = []
+        for mesh in scene.occluders + ([scene.background] if scene.background is not None else []):
+            self.static.append((mesh, self._mesh(mesh.vertices, mesh.vertices, mesh.faces.astype(np.int32))))
+
+    def _mesh(self, positions, texcoords, faces):
+        pos = self.ctx.buffer(np.ascontiguousarray(positions, np.float32).tobytes(), dynamic=True)
+        tex = self.ctx.buffer(np.ascontiguousarray(texcoords, np.float32).tobytes())
+        ibo = self.ctx.buffer(np.ascontiguousarray(faces, np.int32).tobytes())
+        vao = self.ctx.vertex_array(self.prog, [(pos, "3f", "in_pos"), (tex, "3f", "in_tex")], index_buffer=ibo)
+        return pos, vao
+
+    def render(self, t: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB frame t."""
+        scene = self.scene
+        self.fbo.use()
+        self.ctx.enable(self._moderngl.DEPTH_TEST)
+        self.ctx.clear(0.2, 0.2, 0.22, 1.0)
+        self.prog["freq"].value = SCENE_TEXTURE_FREQ
+        for mesh, (pos, vao) in self.static:
+            pos.write(transform_points(scene.world_to_camera[t], mesh.vertices).astype(np.float32).tobytes())
+            self.prog["tint"].value = tuple(float(c) for c in mesh.tint)
+            vao.render()
+        self.prog["freq"].value = BODY_TEXTURE_FREQ
+        for p, (pos, vao) in enumerate(self.people):
+            pos.write(np.ascontiguousarray(scene.vertices[p, t], np.float32).tobytes())
+            self.prog["tint"].value = tuple(float(c) for c in scene.tints[p])
+            vao.render()
+        W, H = self.size
+        image = np.frombuffer(self.fbo.read(components=3), np.uint8).reshape(H, W, 3)[::-1]
+        if (W, H) != self.out_size:
+            image = cv2.resize(image, self.out_size, interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(image)
+
+    def release(self) -> None:
+        for _, vao in self.people + [m for _, m in self.static]:
+            vao.release()
+        self.fbo.release()
+        self.prog.release()
+
+
+def render_scene(scene: SyntheticScene, rest_vertices: np.ndarray, supersample: int = 2) -> np.ndarray:
+    """Render every frame of ``scene``.
+
+    Parameters
+    ----------
+    scene : SyntheticScene
+    rest_vertices : (V, 3) float, object coordinates of the body texture (the body model's rest mesh)
+    supersample : int, render at this multiple of the size and average down
+
+    Returns
+    -------
+    frames : (T, H, W, 3) uint8 RGB
+    """
+    renderer = SceneRenderer(scene, rest_vertices, supersample)
+    try:
+        return np.stack([renderer.render(t) for t in range(scene.vertices.shape[1])])
+    finally:
+        renderer.release()
