@@ -29,6 +29,7 @@ __all__ = [
     "BodyModel",
     "load_body_model",
     "farthest_point_sampling",
+    "prepare_cache",
 ]
 
 #: (3, 3) rotation taking Anny's frame (Z up, facing -Y) to camera axes (y down, facing -z).
@@ -157,7 +158,7 @@ def load_body_model(device: str = "cpu") -> BodyModel:
 
     The cache directory is ``$ANNY_CACHE_DIR`` or ``<project>/.cache/anny``.
     """
-    cache = Path(os.environ.get("ANNY_CACHE_DIR", DEFAULT_CACHE_DIR))
+    cache = _cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
     try:
         import anny
@@ -167,6 +168,25 @@ def load_body_model(device: str = "cpu") -> BodyModel:
         return BodyModel(anny.Anny(), device=device)
     except Exception as exc:  # anny raises many kinds; wrap them with the cache location
         raise BodyModelError(f"could not build the Anny body model (cache {cache}): {exc}") from exc
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("ANNY_CACHE_DIR", DEFAULT_CACHE_DIR))
+
+
+def prepare_cache(prune: bool = True) -> Path:
+    """Build the body model once and delete the large intermediate cache files (~800 MB),
+    keeping the compact model data that later starts load in about a second.
+
+    Returns the cache directory.
+    """
+    load_body_model()
+    cache = _cache_dir()
+    if prune:
+        for file in cache.rglob("*.safetensors"):
+            if not file.name.startswith("build_compact_model_data_"):
+                file.unlink()
+    return cache
 
 
 def farthest_point_sampling(points, n: int, seed: int = 0) -> np.ndarray:

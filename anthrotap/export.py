@@ -6,6 +6,7 @@ point is occluded or filtered out; conversion happens only here.
 """
 
 import pickle
+import re
 from pathlib import Path
 
 import cv2
@@ -25,6 +26,9 @@ __all__ = [
     "save_tapvid_pickle",
     "write_overlay_video",
     "draw_overlay",
+    "safe_name",
+    "write_video",
+    "export_video_labels",
 ]
 
 #: Fewest frames a video needs for the reference loader (48-frame windows at dilation 2).
@@ -185,17 +189,76 @@ def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: i
         pick = np.sort(np.random.default_rng(seed).choice(N, max_tracks, replace=False))
         tracks, visible = tracks[pick], visible[pick]
     colours = _colours(len(tracks))
+    overlay = (draw_overlay(frames[t], tracks, visible, t, colours, trail) for t in range(dims["T"]))
+    return _write_frames(path, overlay, (dims["W"], dims["H"]), fps)
+
+
+def safe_name(name: str) -> str:
+    """A file-name stem derived from an input name that cannot escape the output folder."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip("._")
+    if not stem:
+        raise InputError(f"cannot derive an output name from {name!r}")
+    return stem[:200]
+
+
+def write_video(path, frames, fps: float) -> Path:
+    """Write (T, H, W, 3) uint8 RGB frames as an mp4 (``mp4v``), atomically."""
+    frames = np.asarray(frames)
+    return _write_frames(path, iter(frames), (frames.shape[2], frames.shape[1]), fps)
+
+
+def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
+    """Stream RGB frames into ``path`` (written under a temporary name, then renamed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".partial" + path.suffix)
-    H, W = dims["H"], dims["W"]
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), tuple(size_wh))
     if not writer.isOpened():
         raise InputError(f"{path}: OpenCV cannot write mp4 video here")
     try:
-        for t in range(dims["T"]):
-            writer.write(cv2.cvtColor(draw_overlay(frames[t], tracks, visible, t, colours, trail), cv2.COLOR_RGB2BGR))
+        for frame in frames:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     finally:
         writer.release()
     tmp.replace(path)
     return path
+
+
+def export_video_labels(out_root, name: str, frames, fps: float, tracks, label_visible,
+                        config: ExportConfig | None = None, video_relpath: str | None = None) -> dict:
+    """Write every output of one video under ``out_root``.
+
+    Layout: ``videos/<name>.mp4`` (the frames, unless ``video_relpath`` names an existing video
+    under ``out_root`` with exactly these frames), ``labels/<name>.npy`` (training format),
+    ``overlays/<name>.mp4`` and, if asked, ``tapvid/<name>.pkl``.
+
+    Parameters
+    ----------
+    frames : (T, H, W, 3) uint8 RGB
+    tracks : (N, T, 2) float; label_visible : (N, T) bool
+
+    Returns
+    -------
+    dict of output paths (str) and ``tracks_exported``
+    """
+    config = config or ExportConfig()
+    out_root = Path(out_root)
+    stem = safe_name(name)
+    frames = np.asarray(frames)
+    keep = select_trainable_tracks(label_visible, config.min_visible_frames)
+    tracks = np.asarray(tracks)[keep]
+    label_visible = np.asarray(label_visible, bool)[keep]
+    outputs: dict = {"tracks_exported": int(keep.sum())}
+    if video_relpath is None:
+        video_relpath = f"videos/{stem}.mp4"
+        write_video(out_root / video_relpath, frames, fps)
+    outputs["video"] = str(out_root / video_relpath)
+    record = training_record(tracks, label_visible, frames.shape[1:3], video_relpath)
+    outputs["labels"] = str(save_training_npy(out_root / "labels" / f"{stem}.npy", record))
+    if config.overlay:
+        outputs["overlay"] = str(write_overlay_video(out_root / "overlays" / f"{stem}.mp4", frames, tracks,
+                                                     label_visible, fps, config.overlay_tracks, config.overlay_trail))
+    if config.tapvid_pickle:
+        entry = tapvid_entry(frames, tracks, label_visible)
+        outputs["tapvid"] = str(save_tapvid_pickle(out_root / "tapvid" / f"{stem}.pkl", {stem: entry}))
+    return outputs

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Set up everything in .venv on a fresh machine (idempotent; later runs take seconds).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+# torch first and pinned: a loose spec pulls a multi-GB CUDA build.
+.venv/bin/python -c "import torch, sys; sys.exit(not torch.__version__.startswith('2.13.0'))" 2>/dev/null \
+  || .venv/bin/pip install --quiet torch==2.13.0
+.venv/bin/pip install --quiet -r requirements.txt
+.venv/bin/pip install --quiet --no-deps -e .
+# Off-screen rendering (synthetic scenes) needs Mesa's EGL; install it only where it is missing.
+if ! .venv/bin/python -c "import moderngl; moderngl.create_context(standalone=True, backend='egl')" 2>/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+  else
+    echo "warning: no EGL; install libegl1 libegl-mesa0 libgl1-mesa-dri for synthetic rendering" >&2
+  fi
+fi
+# Build the Anny body model cache inside the project (first time ~1-3 min), keep only the compact file.
+.venv/bin/anthrotap prepare

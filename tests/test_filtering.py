@@ -1,0 +1,146 @@
+import numpy as np
+import pytest
+
+from anthrotap.filtering import FilterParams, filter_tracks, training_visibility
+
+H, W = 20, 30
+
+
+def uniform_flows(T, d=(2.0, 1.0)):
+    fwd = np.zeros((T - 1, H, W, 2), np.float32)
+    fwd[...] = d
+    return fwd, -fwd
+
+
+def moving_track(T, start=(5.0, 5.0), d=(2.0, 1.0)):
+    return np.array(start) + np.arange(T)[:, None] * np.array(d)
+
+
+def run(tracks, fwd, bwd, tracked=None, visible=None, **params):
+    N, T = tracks.shape[:2]
+    tracked = np.ones((N, T), bool) if tracked is None else tracked
+    visible = np.ones((N, T), bool) if visible is None else visible
+    return filter_tracks(tracks, tracked, visible, fwd, bwd, FilterParams(**params))
+
+
+def test_track_following_the_flow_is_kept_whole():
+    T = 5
+    fwd, bwd = uniform_flows(T)
+    r = run(moving_track(T)[None], fwd, bwd)
+    assert r.reliable.all() and not r.erroneous.any()
+    assert r.ratio[0] == pytest.approx(0.0) and r.keep[0] and r.valid_transition.all()
+
+
+def test_normalised_distance_threshold_by_hand():
+    # dH = (3, 0), xi = (1, 0): L = min(3, 1) + 0.5 = 1.5, ||dH - xi|| / L = 2 / 1.5 = 1.33
+    fwd, bwd = uniform_flows(2, (1.0, 0.0))
+    tracks = np.array([[[5.0, 5.0], [8.0, 5.0]]])
+    assert run(tracks, fwd, bwd, tau_dist=1.0).erroneous[0, 0]
+    assert not run(tracks, fwd, bwd, tau_dist=1.4).erroneous[0, 0]
+
+
+def test_spike_flags_both_adjacent_transitions():
+    T = 8
+    fwd, bwd = uniform_flows(T)
+    track = moving_track(T)
+    track[3] += (5.0, -4.0)  # one frame of gross mesh error
+    r = run(track[None], fwd, bwd)
+    np.testing.assert_array_equal(r.erroneous[0], [0, 0, 1, 1, 0, 0, 0])
+    assert r.ratio[0] == pytest.approx(2 / 7, rel=1e-5) and r.keep[0]
+    np.testing.assert_array_equal(r.valid_transition[0], [1, 1, 0, 0, 1, 1, 1])
+    label = training_visibility(r, np.ones((1, T), bool), np.ones((1, T), bool))
+    np.testing.assert_array_equal(label[0], [1, 1, 0, 0, 0, 1, 1, 1])
+
+
+def test_scene_occluder_rejects_track():
+    # a static occluder (zero flow) covers the region where the mesh says the point moves
+    T = 6
+    fwd = np.zeros((T - 1, H, W, 2), np.float32)
+    bwd = np.zeros_like(fwd)
+    r = run(moving_track(T)[None], fwd, bwd)
+    assert r.reliable.all() and r.erroneous.all()
+    assert r.ratio[0] == pytest.approx(1.0, abs=1e-5) and not r.keep[0]
+    assert not r.valid_transition.any()
+
+
+def test_inconsistent_flow_is_unreliable_and_not_counted():
+    T = 5
+    fwd, _ = uniform_flows(T)
+    bwd = np.zeros_like(fwd)  # forward-backward check fails: ||xi + zeta|| = ||(2, 1)||
+    track = moving_track(T)
+    track[2:] += 10.0  # mesh jumps: erroneous, but the flow cannot be trusted there
+    r = run(track[None], fwd, bwd)
+    assert not r.reliable.any()
+    assert r.erroneous[0, 1]
+    assert r.ratio[0] == 0.0 and r.keep[0]
+    assert not r.valid_transition[0, 1]  # an erroneous transition stays invalid in a kept track
+
+
+def test_delta_cons_threshold():
+    T = 3
+    fwd, bwd = uniform_flows(T)
+    bwd = bwd + np.float32(0.6)  # ||xi + zeta|| = 0.85
+    track = moving_track(T)[None]
+    assert run(track, fwd, bwd, delta_cons=1.0).reliable.all()
+    assert not run(track, fwd, bwd, delta_cons=0.5).reliable.any()
+
+
+def test_outside_image_is_unreliable():
+    T = 3
+    fwd, bwd = uniform_flows(T)
+    track = moving_track(T, start=(W - 1.5, 5.0))[None]  # x_t + xi leaves the image
+    assert not run(track, fwd, bwd).reliable.any()
+
+
+def test_untracked_frames_break_transitions():
+    T = 5
+    fwd, bwd = uniform_flows(T)
+    track = moving_track(T)
+    track[2] = np.nan
+    tracked = np.ones((1, T), bool)
+    tracked[0, 2] = False
+    r = run(track[None], fwd, bwd, tracked=tracked)
+    np.testing.assert_array_equal(r.exists[0], [1, 0, 0, 1])
+    assert not r.erroneous.any() and not r.reliable[0, 1:3].any()
+    np.testing.assert_array_equal(r.valid_transition[0], [1, 0, 0, 1])
+
+
+def test_ratio_counts_only_visible_reliable_transitions():
+    T = 6
+    fwd, bwd = uniform_flows(T)
+    track = moving_track(T)
+    track[4:] += 6.0  # transition 3 erroneous (only one)
+    visible = np.ones((1, T), bool)
+    r = run(track[None], fwd, bwd, visible=visible)
+    assert r.ratio[0] == pytest.approx(1 / 5, rel=1e-5)
+    visible[0, 3] = False  # the erroneous transition starts at an occluded frame
+    r = run(track[None], fwd, bwd, visible=visible)
+    assert r.ratio[0] == pytest.approx(0.0) and r.erroneous[0, 3]
+
+
+def test_tracks_are_independent_and_permutable(rng):
+    T, N = 6, 12
+    fwd = rng.normal(0, 2, (T - 1, H, W, 2)).astype(np.float32)
+    bwd = rng.normal(0, 2, (T - 1, H, W, 2)).astype(np.float32)
+    tracks = rng.uniform(2, 17, (N, T, 2))
+    visible = rng.uniform(size=(N, T)) > 0.3
+    r = run(tracks, fwd, bwd, visible=visible)
+    perm = rng.permutation(N)
+    rp = run(tracks[perm], fwd, bwd, visible=visible[perm])
+    for a, b in zip(r, rp):
+        np.testing.assert_array_equal(np.asarray(a)[perm], b)
+
+
+def test_shape_errors_name_the_argument():
+    fwd, bwd = uniform_flows(4)
+    with pytest.raises(ValueError, match="flow_fwd"):
+        filter_tracks(np.zeros((2, 5, 2)), np.ones((2, 5), bool), np.ones((2, 5), bool), fwd, bwd)
+    with pytest.raises(ValueError, match="tracked"):
+        filter_tracks(np.zeros((2, 4, 2)), np.ones((3, 4), bool), np.ones((2, 4), bool), fwd, bwd)
+
+
+def test_params_are_validated():
+    with pytest.raises(ValueError, match="tau_ratio"):
+        FilterParams(tau_ratio=2.0)
+    with pytest.raises(ValueError, match="extra"):
+        FilterParams(tau=1.0)
