@@ -148,6 +148,8 @@ def save_tapvid_pickle(path, entries: dict) -> Path:
 
 
 def _colours(n: int) -> np.ndarray:
+    if n == 0:
+        return np.zeros((0, 3), np.uint8)
     hue = (np.arange(n) * 0.61803398875 % 1.0 * 179).astype(np.uint8)
     hsv = np.stack([hue, np.full(n, 220, np.uint8), np.full(n, 255, np.uint8)], -1)[None]
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]

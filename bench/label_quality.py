@@ -37,7 +37,7 @@ SCENES = {
 GRID = {
     "tau_dist": (0.5, 1.0, 1.5, 2.0, 3.0),
     "eps_norm": (0.5, 1.0, 2.0),
-    "delta_cons": (0.5, 1.0, 2.0),
+    "delta_cons": (1.0, 2.0),
     "tau_ratio": (0.2, 0.3, 0.5),
 }
 

@@ -35,8 +35,8 @@ def test_normalised_distance_threshold_by_hand():
     # dH = (3, 0), xi = (1, 0): L = min(3, 1) + 0.5 = 1.5, ||dH - xi|| / L = 2 / 1.5 = 1.33
     fwd, bwd = uniform_flows(2, (1.0, 0.0))
     tracks = np.array([[[5.0, 5.0], [8.0, 5.0]]])
-    assert run(tracks, fwd, bwd, tau_dist=1.0).erroneous[0, 0]
-    assert not run(tracks, fwd, bwd, tau_dist=1.4).erroneous[0, 0]
+    assert run(tracks, fwd, bwd, tau_dist=1.0, eps_norm=0.5).erroneous[0, 0]
+    assert not run(tracks, fwd, bwd, tau_dist=1.4, eps_norm=0.5).erroneous[0, 0]
 
 
 def test_spike_flags_both_adjacent_transitions():

@@ -23,6 +23,10 @@ from .motion import random_pose_sequence
 __all__ = ["SceneConfig", "SyntheticScene", "Mesh", "generate_scene", "ground_truth_visibility"]
 
 
+#: Range of people's walking speeds across the scene (metres per second).
+WALK_SPEED_M_S = (0.2, 0.7)
+
+
 class SceneConfig(BaseModel):
     """What a synthetic scene holds."""
 
@@ -86,9 +90,10 @@ def _camera_path(config: SceneConfig, rng: np.random.Generator) -> np.ndarray:
     out = np.tile(np.eye(4), (T, 1, 1))
     if not config.camera_motion:
         return out
-    s = np.linspace(0.0, 1.0, T)
-    yaw = np.radians(rng.uniform(3, 8) * rng.choice([-1, 1])) * np.sin(np.pi * s)
-    centre = np.stack([rng.uniform(-0.4, 0.4) * s, 0.05 * np.sin(2 * np.pi * s), rng.uniform(-0.3, 0.3) * s], 1)
+    sec = np.arange(T) / config.fps
+    yaw = np.radians(rng.uniform(2, 5)) * np.sin(2 * np.pi * sec / rng.uniform(5, 9) + rng.uniform(0, 6.3))
+    velocity = rng.uniform(-0.15, 0.15, 3) * [1.0, 0.1, 1.0]  # metres per second
+    centre = velocity[None] * sec[:, None]
     for t in range(T):
         R = Rotation.from_euler("y", yaw[t]).as_matrix().T  # camera turns by yaw: world->camera is its inverse
         out[t, :3, :3] = R
@@ -144,25 +149,28 @@ def generate_scene(config: SceneConfig, body: BodyModel) -> SyntheticScene:
     feet = rest[:, :, 1].max(axis=1)  # lowest point below the root (y down)
 
     world_to_camera = _camera_path(config, rng)
-    s = np.arange(T) / max(T - 1, 1)
+    sec = np.arange(T) / config.fps
+    duration = T / config.fps
     depths = np.sort(rng.uniform(*config.depth_range_m, P))
     rng.shuffle(depths)
     body_pose = np.empty((P, T, body.n_bones, 3), np.float32)
     go = np.empty((P, T, 3), np.float32)
     tr = np.empty((P, T, 3), np.float32)
+
+    def wave(amplitude, freq_hz):
+        return amplitude * np.sin(2 * np.pi * rng.uniform(*freq_hz) * sec + rng.uniform(0, 2 * np.pi))
+
     for p in range(P):
         body_pose[p] = random_pose_sequence(body.bone_labels, T, config.fps, rng, config.motion_speed)
-        half = 0.55 * depths[p] * tan
-        direction = 1.0 if p % 2 == 0 else -1.0  # alternate directions so that paths cross
-        x0 = direction * rng.uniform(-half, -0.3 * half)
-        x1 = direction * rng.uniform(0.3 * half, half)
-        ease = 0.5 - 0.5 * np.cos(np.pi * s)
-        x = x0 + (x1 - x0) * ease
-        z = depths[p] + 0.4 * np.sin(2 * np.pi * (s * rng.uniform(0.5, 1.5) + rng.uniform()))
-        y = ground_y - feet[p] + 0.03 * np.sin(2 * np.pi * s * rng.uniform(2, 5))
+        half = 0.55 * depths[p] * tan  # half the visible width at this depth
+        direction = 1.0 if p % 2 == 0 else -1.0  # alternate directions: paths cross mid-clip
+        speed = direction * rng.uniform(*WALK_SPEED_M_S)
+        x = np.clip(rng.uniform(-0.3, 0.3) * half + speed * (sec - duration / 2), -half, half)
+        z = depths[p] + wave(0.3, (0.1, 0.3))
+        y = ground_y - feet[p] + wave(0.03, (1.0, 2.0))
         yaw0 = rng.uniform(-0.8, 0.8) + (np.pi if rng.uniform() < 0.25 else 0.0)  # some face away
-        yaw = yaw0 + rng.uniform(0.4, 1.2) * np.sin(2 * np.pi * s * rng.uniform(0.3, 1.0) + rng.uniform(0, 6.3))
-        tilt = 0.08 * np.sin(2 * np.pi * s * rng.uniform(0.5, 2.0) + rng.uniform(0, 6.3))
+        yaw = yaw0 + wave(rng.uniform(0.4, 1.2), (0.1, 0.4))
+        tilt = wave(0.08, (0.2, 0.6))
         for t in range(T):
             R_body = Rotation.from_euler("yx", [yaw[t], tilt[t]])
             R_cam = Rotation.from_matrix(world_to_camera[t, :3, :3])

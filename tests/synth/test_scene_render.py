@@ -1,0 +1,62 @@
+import cv2
+import numpy as np
+import pytest
+
+from anthrotap.camera import in_image, project
+from anthrotap.synth import OracleConfig, SceneConfig, generate_scene, ground_truth_visibility, oracle_meshes, render_scene
+from anthrotap.synth.scene import SyntheticScene
+
+
+@pytest.fixture(scope="module")
+def scene(body):
+    return generate_scene(SceneConfig(n_people=2, n_frames=6, width=192, height=108, n_occluders=1, seed=5), body)
+
+
+def test_scene_is_deterministic(body, scene):
+    again = generate_scene(scene.config, body)
+    np.testing.assert_array_equal(again.vertices, scene.vertices)
+    other = generate_scene(scene.config.model_copy(update={"seed": 6}), body)
+    assert not np.allclose(other.vertices, scene.vertices)
+
+
+def test_people_in_front_of_camera_and_in_view(scene):
+    assert (scene.vertices[..., 2] > 1.0).all()
+    xy, _ = project(scene.vertices, scene.intrinsics)
+    assert in_image(xy, scene.config.width, scene.config.height).mean() > 0.5
+
+
+def test_render_matches_projection(body, scene):
+    """Ray-cast visible vertices project onto the person's rendered silhouette."""
+    frames = render_scene(scene, body.rest_vertices)
+    assert frames.shape == (6, 108, 192, 3) and frames.dtype == np.uint8
+    hidden = SyntheticScene(**{**scene.__dict__, "vertices": scene.vertices + np.float32([0, 0, 500])})
+    empty = render_scene(hidden, body.rest_vertices)
+    silhouette = np.abs(frames.astype(int) - empty.astype(int)).sum(-1) > 0
+    silhouette = np.stack([cv2.dilate(s.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 for s in silhouette])
+    ids = np.arange(0, body.n_vertices, 7)
+    vis = ground_truth_visibility(scene, ids)  # (P, T, Q)
+    xy, _ = project(scene.vertices[:, :, ids], scene.intrinsics)
+    inside = in_image(xy, 192, 108) & vis
+    px = np.clip(np.round(xy).astype(int), 0, [191, 107])
+    t_idx = np.broadcast_to(np.arange(6)[None, :, None], inside.shape)
+    on_person = silhouette[t_idx, px[..., 1], px[..., 0]]
+    assert on_person[inside].mean() > 0.99  # within one pixel of the rendered person
+
+
+def test_occluders_hide_vertices(scene):
+    ids = np.arange(0, scene.vertices.shape[2], 5)
+    with_occ = ground_truth_visibility(scene, ids)
+    without = ground_truth_visibility(scene, ids, with_occluders=False)
+    assert (~with_occ & without).sum() > 20  # the occluder hides some vertices
+    # occluders only ever hide; embree's float32 traversal may flip a ray through a shared edge
+    assert (with_occ & ~without).mean() < 1e-4
+
+
+def test_oracle_exact_and_corrupted(body, scene):
+    exact = oracle_meshes(scene, body, OracleConfig.exact())
+    np.testing.assert_allclose(exact.vertices, scene.vertices, atol=1e-5)
+    assert exact.tracked.all() and not exact.burst.any()
+    noisy = oracle_meshes(scene, body, OracleConfig(burst_rate=60.0, miss_rate=0.2, seed=1))
+    assert noisy.burst.any() and not noisy.tracked.all()
+    err = np.linalg.norm(noisy.vertices - scene.vertices, axis=-1).max(-1)  # (P, T) metres
+    assert err[noisy.burst].mean() > 2 * err[~noisy.burst].mean()

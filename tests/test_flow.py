@@ -1,0 +1,33 @@
+import cv2
+import numpy as np
+import pytest
+
+from anthrotap.flow import FlowConfig, compute_flows
+
+
+def shifted_pair(dx, dy, H=120, W=160, seed=0):
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur(rng.integers(0, 255, (H + 40, W + 40, 3), dtype=np.uint8), (7, 7), 0)
+    first = big[20:20 + H, 20:20 + W]
+    second = big[20 - dy:20 - dy + H, 20 - dx:20 - dx + W]  # content moves by (+dx, +dy)
+    return np.stack([first, second])
+
+
+@pytest.mark.parametrize("preset", ["fast", "medium"])
+def test_recovers_translation(preset):
+    fwd, bwd = compute_flows(shifted_pair(3, -2), FlowConfig(preset=preset))
+    assert fwd.shape == (1, 120, 160, 2) and fwd.dtype == np.float32
+    inner = (slice(None), slice(20, -20), slice(20, -20))
+    np.testing.assert_allclose(np.median(fwd[inner].reshape(-1, 2), axis=0), [3, -2], atol=0.3)
+    np.testing.assert_allclose(np.median(bwd[inner].reshape(-1, 2), axis=0), [-3, 2], atol=0.3)
+
+
+def test_pairs_count_and_gray_input():
+    video = np.concatenate([shifted_pair(1, 0), shifted_pair(1, 0)[1:]])
+    fwd, bwd = compute_flows(video[..., 0])
+    assert fwd.shape[0] == bwd.shape[0] == 2
+
+
+def test_rejects_float_frames():
+    with pytest.raises(ValueError, match="uint8"):
+        compute_flows(np.zeros((2, 8, 8, 3), np.float32))
