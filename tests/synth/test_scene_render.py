@@ -9,13 +9,13 @@ from anthrotap.synth.scene import SyntheticScene
 
 @pytest.fixture(scope="module")
 def scene(body):
-    return generate_scene(SceneConfig(n_people=2, n_frames=6, width=192, height=108, n_occluders=1, seed=5), body)
+    return generate_scene(SceneConfig(n_people=2, n_frames=6, width=192, height=108, n_occluders=2, seed=6), body)
 
 
 def test_scene_is_deterministic(body, scene):
     again = generate_scene(scene.config, body)
     np.testing.assert_array_equal(again.vertices, scene.vertices)
-    other = generate_scene(scene.config.model_copy(update={"seed": 6}), body)
+    other = generate_scene(scene.config.model_copy(update={"seed": 7}), body)
     assert not np.allclose(other.vertices, scene.vertices)
 
 
