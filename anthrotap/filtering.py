@@ -34,9 +34,9 @@ class FilterParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     delta_cons: float = Field(1.0, gt=0, description="forward-backward consistency threshold, pixels")
-    tau_dist: float = Field(0.5, gt=0, description="threshold on the normalised displacement difference")
+    tau_dist: float = Field(1.0, gt=0, description="threshold on the normalised displacement difference")
     tau_ratio: float = Field(0.5, ge=0, le=1, description="largest share of erroneous transitions in a kept track")
-    eps_norm: float = Field(2.0, gt=0, description="added to the shorter displacement length, pixels")
+    eps_norm: float = Field(0.5, gt=0, description="added to the shorter displacement length, pixels")
     eps_ratio: float = Field(1e-6, gt=0, description="stabiliser of the ratio R")
 
 

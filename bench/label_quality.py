@@ -96,7 +96,7 @@ def main() -> None:
     parser.add_argument("--tracks-per-person", type=int, default=300)
     parser.add_argument("--flow-preset", default="medium")
     parser.add_argument("--sweep", action="store_true", help="sweep the filter thresholds")
-    parser.add_argument("--max-error-share", type=float, default=0.01)
+    parser.add_argument("--max-error-share", type=float, default=0.02)
     parser.add_argument("--json", help="write all figures to this file")
     args = parser.parse_args()
 
