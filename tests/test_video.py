@@ -97,3 +97,17 @@ def test_folder_with_broken_image(folder):
 def test_empty_folder(tmp_path):
     with pytest.raises(VideoError, match="no images"):
         read_frames(tmp_path)
+
+
+def test_zero_frame_video_is_rejected(tmp_path):
+    path = tmp_path / "zero.mp4"
+    cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (32, 32)).release()
+    assert path.stat().st_size > 0  # a container with no frames
+    with pytest.raises(VideoError, match="zero.mp4"):
+        read_frames(path)
+
+
+def test_single_frame_video(tmp_path):
+    path = write_video(tmp_path / "one.mp4", frames(T=1), 10.0)
+    video, _ = read_frames(path)
+    assert video.shape[0] == 1 and probe(path).n_frames == 1
