@@ -102,7 +102,7 @@ def _open_capture(path: Path) -> cv2.VideoCapture:
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         cap.release()
-        raise VideoError(path, "cannot be opened as a video (unreadable, truncated or not a video)")
+        raise VideoError(path, "cannot be opened as a video (unreadable, truncated, without frames, or not a video)")
     return cap
 
 
