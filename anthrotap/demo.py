@@ -16,7 +16,6 @@ from .body import load_body_model
 from .export import ExportConfig, export_video_labels
 from .filtering import FilterParams
 from .flow import FlowConfig, compute_flows
-from .metrics import trajectory_complexity, trajectory_diversity
 from .pipeline import TrackConfig, VisibilityConfig, annotate_meshes, sample_track_vertices
 from .synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene
 from .synth.evaluate import ground_truth_tracks, label_quality
@@ -75,8 +74,8 @@ def run_synthetic_demo(out_dir, config: DemoConfig | None = None, name: str = "s
         "people": config.scene.n_people,
         "tracks": int(annotation.projected.tracks.shape[0]),
         "tracks_kept": int(annotation.filtered.keep.sum()),
-        "complexity": trajectory_complexity(annotation.projected.tracks, annotation.label_visible, size_hw),
-        "diversity": trajectory_diversity(annotation.projected.tracks, annotation.label_visible, size_hw),
+        "complexity": quality["after"]["complexity"],
+        "diversity": quality["after"]["diversity"],
         "label_quality": quality,
         "seconds": seconds,
         "outputs": outputs,

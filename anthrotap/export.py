@@ -5,6 +5,7 @@ AnthroTAP / LocoTrack training ``.npy`` is frames-major (T, N, 2) with ``occlusi
 point is occluded or filtered out; conversion happens only here.
 """
 
+import contextlib
 import pickle
 import re
 from pathlib import Path
@@ -45,6 +46,20 @@ class ExportConfig(BaseModel):
     overlay: bool = Field(True, description="write an overlay video of the kept tracks")
     overlay_tracks: int = Field(300, ge=1, description="tracks drawn in the overlay")
     overlay_trail: int = Field(8, ge=0, description="trail length in frames")
+
+
+@contextlib.contextmanager
+def _staged(path):
+    """Yield a temporary sibling of ``path`` (same suffix) that replaces ``path`` only when the
+    block succeeds, so readers never see a partial file; a failed write leaves no temporary."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial" + path.suffix)
+    try:
+        yield tmp
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def select_trainable_tracks(label_visible, min_visible_frames: int = 4) -> np.ndarray:
@@ -97,13 +112,9 @@ def save_training_npy(path, record: dict) -> Path:
     """Write ``record`` with ``np.save`` (the reference loader reads it with allow_pickle)."""
     if not np.isfinite(record["tracks"]).all():
         raise InputError(f"{path}: refusing to write non-finite track positions")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as fh:
+    with _staged(path) as tmp, open(tmp, "wb") as fh:
         np.save(fh, record, allow_pickle=True)
-    tmp.replace(path)
-    return path
+    return Path(path)
 
 
 def load_training_npy(path) -> dict:
@@ -138,13 +149,9 @@ def tapvid_entry(video, tracks, label_visible) -> dict:
 
 def save_tapvid_pickle(path, entries: dict) -> Path:
     """Write {name: tapvid_entry} with pickle (a format of trusted local files)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as fh:
+    with _staged(path) as tmp, open(tmp, "wb") as fh:
         pickle.dump(entries, fh, protocol=pickle.HIGHEST_PROTOCOL)
-    tmp.replace(path)
-    return path
+    return Path(path)
 
 
 def _colours(n: int) -> np.ndarray:
@@ -211,19 +218,16 @@ def write_video(path, frames, fps: float) -> Path:
 
 def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
     """Stream RGB frames into ``path`` (written under a temporary name, then renamed)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".partial" + path.suffix)
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), tuple(size_wh))
-    if not writer.isOpened():
-        raise InputError(f"{path}: OpenCV cannot write mp4 video here")
-    try:
-        for frame in frames:
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
-    tmp.replace(path)
-    return path
+    with _staged(path) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), tuple(size_wh))
+        if not writer.isOpened():
+            raise InputError(f"{path}: OpenCV cannot write mp4 video here")
+        try:
+            for frame in frames:
+                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        finally:
+            writer.release()
+    return Path(path)
 
 
 def export_video_labels(out_root, name: str, frames, fps: float, tracks, label_visible,

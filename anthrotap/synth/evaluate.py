@@ -6,9 +6,8 @@ Used by ``bench/label_quality.py`` and the end-to-end tests. Tracks are indexed 
 
 import numpy as np
 
-from ..camera import in_image, project
 from ..metrics import position_accuracy, trajectory_complexity, trajectory_diversity
-from ..pipeline import Annotation
+from ..pipeline import Annotation, project_tracks
 from .scene import SyntheticScene, ground_truth_visibility
 
 __all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "ERROR_PX_256"]
@@ -35,17 +34,14 @@ def ground_truth_tracks(scene: SyntheticScene, vertex_ids) -> GroundTruth:
     """Exact tracks and visibility of the sampled vertices of every person (N = P * Q)."""
     P, T = scene.vertices.shape[:2]
     ids = np.asarray(vertex_ids, np.int64)
-    Q = len(ids)
-    K = scene.intrinsics
-    xy, in_front = project(scene.vertices[:, :, ids], K)
-    xy = xy.transpose(0, 2, 1, 3).reshape(P * Q, T, 2)
-    view = (in_front.transpose(0, 2, 1).reshape(P * Q, T)) & in_image(xy, K.width, K.height)
-    vis = ground_truth_visibility(scene, ids).transpose(0, 2, 1).reshape(P * Q, T) & view
-    if scene.occluders:
-        vis_people = ground_truth_visibility(scene, ids, with_occluders=False).transpose(0, 2, 1).reshape(P * Q, T) & view
-    else:
-        vis_people = vis.copy()
-    return GroundTruth(xy, vis, vis_people)
+    projected = project_tracks(scene.vertices, np.ones((P, T), bool), ids, scene.intrinsics)
+
+    def per_track(vis):  # (P, T, Q) -> (N, T), track n = p * Q + q
+        return vis.transpose(0, 2, 1).reshape(P * len(ids), T) & projected.in_view
+
+    vis = per_track(ground_truth_visibility(scene, ids))
+    vis_people = per_track(ground_truth_visibility(scene, ids, with_occluders=False)) if scene.occluders else vis.copy()
+    return GroundTruth(projected.tracks, vis, vis_people)
 
 
 def label_quality(annotation: Annotation, truth: GroundTruth, size_hw) -> dict:
