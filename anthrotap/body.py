@@ -40,18 +40,10 @@ DEFAULT_CACHE_DIR = _PROJECT_ROOT / ".cache" / "anny"
 
 
 def _rotvec_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
-    """(..., 3) axis-angle -> (..., 3, 3) rotation (Rodrigues, safe at zero)."""
-    angle = rotvec.norm(dim=-1, keepdim=True)
-    small = angle < 1e-8
-    axis = rotvec / torch.where(small, torch.ones_like(angle), angle)
-    x, y, z = axis.unbind(-1)
-    zero = torch.zeros_like(x)
-    k = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*rotvec.shape[:-1], 3, 3)
-    s = torch.sin(angle)[..., None]
-    c = torch.cos(angle)[..., None]
-    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(k)
-    rot = eye + s * k + (1 - c) * (k @ k)
-    return torch.where(small[..., None], eye + torch.zeros_like(k), rot)
+    """(..., 3) axis-angle -> (..., 3, 3) rotation; exact gradients at zero (the fitting starts there)."""
+    import roma
+
+    return roma.rotvec_to_rotmat(rotvec)
 
 
 class BodyModel:

@@ -42,6 +42,8 @@ _FRAGMENT_SHADER = """
 #version 330
 uniform vec3 tint;
 uniform float freq;
+uniform float contrast;  // 1: full two-colour texture (for flow); low: near-uniform skin (for detectors)
+uniform float lighting;  // weight of the view-angle shading
 in vec3 v_tex;
 in vec3 v_cam;
 out vec4 f_col;
@@ -54,10 +56,11 @@ float noise(vec3 x) {
 float fbm(vec3 x) { float v = 0.0, a = 0.5; for (int i = 0; i < 4; i++) { v += a * noise(x); x *= 2.03; a *= 0.5; } return v; }
 void main() {
     vec3 nrm = normalize(cross(dFdx(v_cam), dFdy(v_cam)));
-    float shade = 0.75 + 0.25 * abs(dot(nrm, normalize(v_cam)));
+    float shade = 1.0 - lighting + lighting * abs(dot(nrm, normalize(v_cam)));
     float pattern = fbm(v_tex * freq);
     vec3 other = vec3(1.0) - tint;
-    vec3 col = mix(tint, other, smoothstep(0.35, 0.65, pattern)) * (0.55 + 0.9 * pattern);
+    vec3 textured = mix(tint, other, smoothstep(0.35, 0.65, pattern)) * (0.55 + 0.9 * pattern);
+    vec3 col = mix(tint * (0.9 + 0.2 * pattern), textured, contrast);
     f_col = vec4(clamp(col * shade, 0.0, 1.0), 1.0);
 }
 """
@@ -66,6 +69,11 @@ _NEAR, _FAR = 0.05, 100.0
 #: Texture frequencies (features per metre) of bodies and of static scene meshes.
 BODY_TEXTURE_FREQ = 28.0
 SCENE_TEXTURE_FREQ = 6.0
+#: Render styles: (body texture contrast, scene texture contrast, lighting weight). "texture" gives
+#: optical flow strong features; "person" looks more like people (near-uniform skin tones, softer
+#: background, stronger shading), so that person detectors fire on it.
+STYLES = {"texture": (1.0, 1.0, 0.25), "person": (0.12, 0.35, 0.6)}
+SKIN_TINTS = np.array([[0.87, 0.67, 0.55], [0.55, 0.38, 0.28], [0.95, 0.78, 0.66], [0.72, 0.52, 0.40]])
 
 
 @functools.lru_cache(maxsize=1)
@@ -78,8 +86,12 @@ def _context():
 class SceneRenderer:
     """Renders frames of one scene; GL buffers are made once and positions updated per frame."""
 
-    def __init__(self, scene: SyntheticScene, rest_vertices: np.ndarray, supersample: int = 2):
+    def __init__(self, scene: SyntheticScene, rest_vertices: np.ndarray, supersample: int = 2, style: str = "texture"):
         import moderngl
+
+        if style not in STYLES:
+            raise ValueError(f"style: expected one of {sorted(STYLES)}, got {style!r}")
+        self.style = style
 
         self.scene = scene
         self.ctx = ctx = _context()
@@ -116,15 +128,20 @@ class SceneRenderer:
         self.fbo.use()
         self.ctx.enable(self._moderngl.DEPTH_TEST)
         self.ctx.clear(0.2, 0.2, 0.22, 1.0)
+        body_contrast, scene_contrast, lighting = STYLES[self.style]
+        self.prog["lighting"].value = lighting
+        self.prog["contrast"].value = scene_contrast
         self.prog["freq"].value = SCENE_TEXTURE_FREQ
         for mesh, (pos, vao) in self.static:
             pos.write(transform_points(scene.world_to_camera[t], mesh.vertices).astype(np.float32).tobytes())
             self.prog["tint"].value = tuple(float(c) for c in mesh.tint)
             vao.render()
         self.prog["freq"].value = BODY_TEXTURE_FREQ
+        self.prog["contrast"].value = body_contrast
         for p, (pos, vao) in enumerate(self.people):
             pos.write(np.ascontiguousarray(scene.vertices[p, t], np.float32).tobytes())
-            self.prog["tint"].value = tuple(float(c) for c in scene.tints[p])
+            tint = scene.tints[p] if self.style == "texture" else SKIN_TINTS[p % len(SKIN_TINTS)]
+            self.prog["tint"].value = tuple(float(c) for c in tint)
             vao.render()
         W, H = self.size
         image = np.frombuffer(self.fbo.read(components=3), np.uint8).reshape(H, W, 3)[::-1]
@@ -139,7 +156,8 @@ class SceneRenderer:
         self.prog.release()
 
 
-def render_scene(scene: SyntheticScene, rest_vertices: np.ndarray, supersample: int = 2) -> np.ndarray:
+def render_scene(scene: SyntheticScene, rest_vertices: np.ndarray, supersample: int = 2,
+                 style: str = "texture") -> np.ndarray:
     """Render every frame of ``scene``.
 
     Parameters
@@ -147,12 +165,13 @@ def render_scene(scene: SyntheticScene, rest_vertices: np.ndarray, supersample: 
     scene : SyntheticScene
     rest_vertices : (V, 3) float, object coordinates of the body texture (the body model's rest mesh)
     supersample : int, render at this multiple of the size and average down
+    style : "texture" (strong texture for flow) or "person" (skin tones, for person detectors)
 
     Returns
     -------
     frames : (T, H, W, 3) uint8 RGB
     """
-    renderer = SceneRenderer(scene, rest_vertices, supersample)
+    renderer = SceneRenderer(scene, rest_vertices, supersample, style)
     try:
         return np.stack([renderer.render(t) for t in range(scene.vertices.shape[1])])
     finally:

@@ -1,0 +1,194 @@
+"""People and their 33 BlazePose landmarks in every frame (mediapipe PoseLandmarker, CPU).
+
+Output per frame: up to ``num_poses`` people, each with 33 landmarks in pixels of the frames
+given (x right, y down, pixel centres at integer coordinates), a per-landmark confidence
+(mediapipe's visibility), and 33 metric world landmarks (metres, origin between the hips, camera
+axes: x right, y down, z away from the camera). Arrays are padded to the most people seen in any
+frame; ``count[t]`` says how many entries of frame t are real.
+
+Small people are often missed by the full-frame detector; :func:`detect_in_crops` re-runs the
+landmark model on given boxes (predicted from a person's track) at a larger scale.
+"""
+
+import logging
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ._checks import as_array
+from .pose_bundle import ensure_pose_bundle
+
+__all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "keypoint_boxes"]
+
+log = logging.getLogger(__name__)
+N_LANDMARKS = 33
+# mediapipe's result parsing calls a deprecated protobuf API on every frame
+warnings.filterwarnings("ignore", message="SymbolDatabase.GetPrototype", category=UserWarning)
+
+
+class DetectionConfig(BaseModel):
+    """Keypoint detection stage settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    num_poses: int = Field(6, ge=1, le=20, description="most people detected per frame")
+    min_detection_confidence: float = Field(0.3, ge=0, le=1)
+    min_presence_confidence: float = Field(0.3, ge=0, le=1)
+    min_tracking_confidence: float = Field(0.3, ge=0, le=1)
+    max_side: int = Field(640, ge=64, description="frames are downscaled to this longest side for detection")
+    crop_rerun: bool = Field(True, description="re-run the landmark model on predicted boxes of missed people")
+    crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
+    crop_side: int = Field(384, ge=64, description="crops are resized to this side")
+
+
+@dataclass
+class Detections:
+    """Per-frame detections, padded to M = most people in any frame."""
+
+    keypoints: np.ndarray  #: (T, M, 33, 2) float32 pixel xy, NaN in padding
+    confidence: np.ndarray  #: (T, M, 33) float32 in [0, 1], 0 in padding
+    world: np.ndarray  #: (T, M, 33, 3) float32 metres, hip-centred, NaN in padding
+    count: np.ndarray  #: (T,) int64 people detected in frame t
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.count.shape[0])
+
+    @classmethod
+    def from_lists(cls, per_frame: list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]) -> "Detections":
+        T = len(per_frame)
+        M = max([len(f) for f in per_frame] + [1])
+        kp = np.full((T, M, N_LANDMARKS, 2), np.nan, np.float32)
+        conf = np.zeros((T, M, N_LANDMARKS), np.float32)
+        world = np.full((T, M, N_LANDMARKS, 3), np.nan, np.float32)
+        for t, people in enumerate(per_frame):
+            for m, (xy, c, w) in enumerate(people):
+                kp[t, m], conf[t, m], world[t, m] = xy, c, w
+        return cls(kp, conf, world, np.array([len(f) for f in per_frame], np.int64))
+
+
+def _landmarker(config: DetectionConfig, video_mode: bool, num_poses: int):
+    with warnings.catch_warnings():  # protobuf deprecation noise from inside mediapipe
+        warnings.simplefilter("ignore", UserWarning)
+        from mediapipe.tasks.python import BaseOptions
+        from mediapipe.tasks.python import vision
+
+    options = vision.PoseLandmarkerOptions(
+        base_options=BaseOptions(model_asset_path=str(ensure_pose_bundle())),
+        running_mode=vision.RunningMode.VIDEO if video_mode else vision.RunningMode.IMAGE,
+        num_poses=num_poses,
+        min_pose_detection_confidence=config.min_detection_confidence,
+        min_pose_presence_confidence=config.min_presence_confidence,
+        min_tracking_confidence=config.min_tracking_confidence,
+    )
+    return vision.PoseLandmarker.create_from_options(options)
+
+
+def _mp_image(rgb: np.ndarray):
+    import mediapipe as mp
+
+    return mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb))
+
+
+def _people(result, scale_xy: np.ndarray, offset_xy: np.ndarray) -> list:
+    """mediapipe result -> list of (xy (33, 2) px, confidence (33,), world (33, 3))."""
+    people = []
+    for image_lms, world_lms in zip(result.pose_landmarks, result.pose_world_landmarks):
+        norm = np.array([[p.x, p.y] for p in image_lms], np.float64)
+        conf = np.array([p.visibility if p.visibility is not None else 1.0 for p in image_lms], np.float32)
+        world = np.array([[p.x, p.y, p.z] for p in world_lms], np.float32)
+        # normalised [0, 1] edges -> pixel centres at integer coordinates
+        xy = (norm * scale_xy - 0.5 + offset_xy).astype(np.float32)
+        people.append((xy, np.clip(conf, 0, 1), world))
+    return people
+
+
+def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> Detections:
+    """Detect people and landmarks in every frame (mediapipe VIDEO mode, which also tracks).
+
+    Parameters
+    ----------
+    frames : (T, H, W, 3) uint8 RGB
+    fps : frame rate (timestamps for the VIDEO running mode)
+
+    Returns
+    -------
+    Detections with keypoints in pixels of ``frames``.
+    """
+    config = config or DetectionConfig()
+    frames = as_array(frames, "frames", "T,H,W,3", dtype=np.uint8)
+    T, H, W, _ = frames.shape
+    scale = min(1.0, config.max_side / max(H, W))
+    per_frame = []
+    with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker:
+        for t in range(T):
+            frame = frames[t] if scale == 1.0 else cv2.resize(
+                frames[t], (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
+            result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
+            per_frame.append(_people(result, np.array([W, H], np.float64), np.zeros(2)))
+    return Detections.from_lists(per_frame)
+
+
+def keypoint_boxes(keypoints, confidence, min_confidence: float = 0.3) -> np.ndarray:
+    """Axis-aligned boxes of confident keypoints.
+
+    Parameters
+    ----------
+    keypoints : (..., K, 2) pixel xy
+    confidence : (..., K)
+
+    Returns
+    -------
+    boxes : (..., 4) float64 x0, y0, x1, y1 (NaN where no keypoint is confident)
+    """
+    kp = np.asarray(keypoints, np.float64)
+    ok = (np.asarray(confidence) >= min_confidence) & np.isfinite(kp).all(-1)
+    x = np.where(ok, kp[..., 0], np.nan)
+    y = np.where(ok, kp[..., 1], np.nan)
+    with warnings.catch_warnings():  # all-NaN rows give NaN boxes, which is what we want
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.stack([np.nanmin(x, -1), np.nanmin(y, -1), np.nanmax(x, -1), np.nanmax(y, -1)], -1)
+
+
+class CropDetector:
+    """Re-runs the landmark model on square crops around given boxes (one model, many crops).
+
+    Use as a context manager; :meth:`detect` takes one box at a time.
+    """
+
+    def __init__(self, frames, config: DetectionConfig | None = None):
+        self.config = config or DetectionConfig()
+        self.frames = as_array(frames, "frames", "T,H,W,3", dtype=np.uint8)
+        self.crops_run = 0
+        self._landmarker = None
+
+    def __enter__(self) -> "CropDetector":
+        self._landmarker = _landmarker(self.config, video_mode=False, num_poses=1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._landmarker.close()
+
+    def detect(self, t: int, box):
+        """Find one person in frame t near ``box`` (4,) x0, y0, x1, y1 pixels.
+
+        Returns None or (xy (33, 2) px, confidence (33,), world (33, 3)) in pixels of the frames.
+        """
+        _, H, W, _ = self.frames.shape
+        x0, y0, x1, y1 = np.asarray(box, np.float64)
+        size = int(round(max(x1 - x0, y1 - y0, 8.0) * self.config.crop_scale))
+        left, top = int(round((x0 + x1 - size) / 2)), int(round((y0 + y1 - size) / 2))
+        sx0, sy0, sx1, sy1 = max(left, 0), max(top, 0), min(left + size, W), min(top + size, H)
+        if sx1 <= sx0 or sy1 <= sy0:
+            return None
+        crop = np.zeros((size, size, 3), np.uint8)  # black outside the frame
+        crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = self.frames[t, sy0:sy1, sx0:sx1]
+        side = self.config.crop_side
+        crop = cv2.resize(crop, (side, side), interpolation=cv2.INTER_AREA if size > side else cv2.INTER_LINEAR)
+        self.crops_run += 1
+        people = _people(self._landmarker.detect(_mp_image(crop)), np.array([size, size], np.float64),
+                         np.array([left, top], np.float64))
+        return people[0] if people else None

@@ -1,0 +1,327 @@
+"""Fit the body model to tracked 2D keypoints and metric 3D landmarks (one shape per person).
+
+For every person track p: one phenotype (the paper's beta_p) for the whole track, and per frame
+a body pose, a global orientation and a translation in the camera frame, such that the model's
+regressed keypoints (:class:`~anthrotap.body_keypoints.KeypointModel`) agree with the detector.
+
+Loss, per frame (residuals relative to the person's height in the image, so small and large
+people weigh alike):
+- 2D: confidence-weighted Huber of the reprojection error (per cent of the box height);
+- 3D: confidence-weighted Huber of root-relative keypoints against the detector's metric world
+  landmarks (cm); this fixes the body size, hence the depth (the size-distance ambiguity);
+- pose prior: Gaussian per bone with a per-bone standard deviation (soft joint limits);
+- temporal smoothness: squared second differences of translation, pose and orientation between
+  consecutive frames of a track (gap frames without detections are filled by it);
+- shape prior: Gaussian around the mean phenotype (an average-height prior).
+Initialisation: weak-perspective fit of the world landmarks to the 2D keypoints (depth and root
+position) and Kabsch alignment of the rest keypoints to them (orientation). Two starts per
+frame for the orientation (the Kabsch one and the same turned 180 degrees about the body axis)
+are optimised per frame; the better one seeds the joint fit of the whole track.
+"""
+
+import logging
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import roma
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from ._checks import as_array
+from .body import BodyModel, load_body_model
+from .body_keypoints import KeypointModel
+from .camera import Intrinsics
+from .landmarks import FIT_NAMES
+
+__all__ = ["FitConfig", "BodyFit", "fit_people", "POSE_STD"]
+
+log = logging.getLogger(__name__)
+
+#: Standard deviation (rad) of the pose prior per optimised bone; other bones stay at rest.
+POSE_STD = {
+    **{b: 0.12 for b in ("spine01", "spine02", "spine03", "spine04", "spine05", "neck01", "neck02", "neck03", "head")},
+    **{f"{b}.{s}": v for s in "LR" for b, v in (
+        ("clavicle", 0.1), ("shoulder01", 0.2), ("upperarm01", 0.5), ("upperarm02", 0.2), ("lowerarm01", 0.5),
+        ("lowerarm02", 0.2), ("wrist", 0.2), ("pelvis", 0.05), ("upperleg01", 0.35), ("upperleg02", 0.15),
+        ("lowerleg01", 0.35), ("lowerleg02", 0.1), ("foot", 0.2))},
+}
+_HIPS = (FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip"))
+
+
+class FitConfig(BaseModel):
+    """Body-model fitting stage settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    iterations: int = Field(150, ge=0, description="Adam steps of the joint fit of whole tracks")
+    start_iterations: int = Field(40, ge=0, description="Adam steps per orientation start (per frame)")
+    learning_rate: float = Field(0.04, gt=0)
+    huber_2d: float = Field(2.0, gt=0, description="Huber threshold, per cent of box height")
+    huber_3d_cm: float = Field(4.0, gt=0)
+    weight_3d: float = Field(0.3, ge=0)
+    weight_pose_prior: float = Field(0.5, ge=0)
+    weight_shape_prior: float = Field(2.0, ge=0)
+    weight_smooth_transl: float = Field(2.0, ge=0, description="per cm^2 of second difference")
+    weight_smooth_pose: float = Field(200.0, ge=0, description="per rad^2 of second difference")
+    fit_shape: bool = True
+    min_keypoints: int = Field(6, ge=1, description="frames with fewer confident keypoints are flagged")
+    min_confidence: float = Field(0.5, ge=0, le=1, description="confident keypoint threshold (counts, residuals)")
+    max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")
+    batch_people: int = Field(8, ge=1, description="tracks optimised together")
+
+
+@dataclass
+class BodyFit:
+    """Fitted body-model parameters per person track and frame (P tracks, T frames)."""
+
+    body_pose: np.ndarray  #: (P, T, J, 3) float32 axis-angle (0 where not fitted)
+    phenotype: np.ndarray  #: (P, 6) float32 in [0, 1], constant per track
+    global_orient: np.ndarray  #: (P, T, 3) float32 axis-angle, camera frame
+    transl: np.ndarray  #: (P, T, 3) float32 metres, camera frame
+    fitted: np.ndarray  #: (P, T) bool, parameters are valid and the fit is good
+    flagged: np.ndarray  #: (P, T) bool, fitted frame rejected (too few keypoints or large residual)
+    residual_px: np.ndarray  #: (P, T) float32 mean 2D error of confident keypoints (NaN where unobserved)
+    relative_residual: np.ndarray  #: (P, T) float32 residual_px / box height
+
+
+def _rot_y(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Rotation R minimising sum w ||R src - dst||^2 (points already centred). (K,3),(K,3),(K,) -> (3,3)."""
+    H = (src * w[:, None]).T @ dst
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    return Vt.T @ D @ U.T
+
+
+def _initial_pose(kp2d, conf, world, ok, rest_kp, K: Intrinsics, min_conf):
+    """Per observed frame: rotation (3,3) and root translation from a weak-perspective fit.
+
+    kp2d (K,2), conf (K,), world (K,3) hip-centred metres, rest_kp (K,3) hip-centred rest keypoints.
+    """
+    use = ok & (conf >= min_conf) & np.isfinite(world).all(-1)
+    if use.sum() < 3:
+        use = ok & np.isfinite(world).all(-1)
+    w = np.maximum(conf[use], 1e-3)
+    Wxy, x = world[use, :2], kp2d[use]
+    mw, mx = (Wxy * w[:, None]).sum(0) / w.sum(), (x * w[:, None]).sum(0) / w.sum()
+    var = (w[:, None] * (Wxy - mw) ** 2).sum()
+    scale = (w[:, None] * (Wxy - mw) * (x - mx)).sum() / max(var, 1e-9)
+    scale = max(scale, 1e-3)
+    hip_px = mx - scale * mw  # image position of the world origin (hip centre)
+    f = (K.fx + K.fy) / 2
+    z = f / scale
+    hip = np.array([(hip_px[0] - K.cx) * z / K.fx, (hip_px[1] - K.cy) * z / K.fy, z])
+    R = _kabsch(rest_kp[use], world[use], w)
+    return R, hip
+
+
+def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrinsics,
+               body: BodyModel | None = None, config: FitConfig | None = None) -> BodyFit:
+    """Fit the body model to every person track.
+
+    Parameters
+    ----------
+    keypoints : (P, T, K, 2) float pixel xy of :data:`~anthrotap.landmarks.FIT_NAMES` (NaN unobserved)
+    confidence : (P, T, K) float in [0, 1]
+    world : (P, T, K, 3) float metric hip-centred landmarks, camera axes (NaN where unknown)
+    observed : (P, T) bool frames with a detection
+    span : (P, T) bool frames to fit (observed plus bridged gaps)
+    intrinsics : camera of the frames the keypoints are in
+
+    Returns
+    -------
+    BodyFit
+    """
+    config = config or FitConfig()
+    body = body or load_body_model()
+    kp = as_array(keypoints, "keypoints", "P,T,K,2")
+    P, T, Kn, _ = kp.shape
+    conf = as_array(confidence, "confidence", "P,T,K", dims={"P": P, "T": T, "K": Kn})
+    wl = as_array(world, "world", "P,T,K,3", dims={"P": P, "T": T, "K": Kn})
+    observed = as_array(observed, "observed", "P,T", dims={"P": P, "T": T}, dtype=bool)
+    span = as_array(span, "span", "P,T", dims={"P": P, "T": T}, dtype=bool) | observed
+    model = KeypointModel(body)
+    J = body.n_bones
+    out = BodyFit(np.zeros((P, T, J, 3), np.float32), np.full((P, 6), 0.5, np.float32),
+                  np.zeros((P, T, 3), np.float32), np.zeros((P, T, 3), np.float32), np.zeros((P, T), bool),
+                  np.zeros((P, T), bool), np.full((P, T), np.nan, np.float32), np.full((P, T), np.nan, np.float32))
+    for start in range(0, P, config.batch_people):
+        people = list(range(start, min(P, start + config.batch_people)))
+        if span[people].any():
+            _fit_batch(out, people, kp, conf, wl, observed, span, intrinsics, body, model, config)
+    return out
+
+
+def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics, body, model, config: FitConfig):
+    torch.manual_seed(0)
+    J = body.n_bones
+    bones = [body.bone_index(b) for b in POSE_STD]
+    std = torch.tensor(list(POSE_STD.values()), dtype=torch.float32)
+    rows = [(p, t) for p in people for t in np.flatnonzero(span[p])]
+    B = len(rows)
+    rp = np.array([p for p, _ in rows])
+    rt = np.array([t for _, t in rows])
+    track = np.searchsorted(np.array(people), rp)  # 0..len(people)-1
+    x2d = np.nan_to_num(kp[rp, rt]).astype(np.float32)
+    c2d = np.where(observed[rp, rt][:, None] & np.isfinite(kp[rp, rt]).all(-1), conf[rp, rt], 0).astype(np.float32)
+    w3d = np.nan_to_num(wl[rp, rt]).astype(np.float32)
+    c3d = np.where(np.isfinite(wl[rp, rt]).all(-1), c2d, 0).astype(np.float32)
+    w3d = w3d - w3d[:, list(_HIPS)].mean(1, keepdims=True)
+    height = _box_height(x2d, c2d)
+    # rest keypoints of the mean shape, hip-centred
+    with torch.no_grad():
+        coeffs0, rbp0 = model.shape_coefficients(torch.full((1, 6), 0.5))
+        rest = model.keypoints(torch.zeros(1, J, 3), coeffs0, rbp0)[0].numpy()
+    rest_hip = rest[list(_HIPS)].mean(0)
+    rest_c = rest - rest_hip
+    # initial orientation and root position per row (observed), interpolated in gaps
+    R0 = np.tile(np.eye(3), (B, 1, 1))
+    hip0 = np.full((B, 3), np.nan)
+    for i in range(B):
+        if c2d[i].max() > 0:
+            R0[i], hip0[i] = _initial_pose(x2d[i], c2d[i], w3d[i], c2d[i] > 0, rest_c, K, config.min_confidence)
+    for p in people:
+        sel = np.flatnonzero(rp == p)
+        good = sel[np.isfinite(hip0[sel]).all(-1)]
+        if len(good) == 0:
+            hip0[sel] = [0, 0, 5.0]
+            continue
+        for d in range(3):
+            hip0[sel, d] = np.interp(rt[sel], rt[good], hip0[good, d])
+        for i in sel:
+            if not np.isfinite(hip0[i]).all() or c2d[i].max() == 0:
+                R0[i] = R0[good[np.argmin(np.abs(rt[good] - rt[i]))]]
+    flip = _rot_y(math.pi)
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
+    x2d_t, c2d_t, w3d_t, c3d_t, h_t = t(x2d), t(c2d), t(w3d), t(c3d), t(height)
+    Kt = t([K.fx, K.fy, K.cx, K.cy])
+
+    def data_loss(kp3, rows_idx):
+        proj = torch.stack([Kt[0] * kp3[..., 0] / kp3[..., 2].clamp(min=1e-3) + Kt[2],
+                            Kt[1] * kp3[..., 1] / kp3[..., 2].clamp(min=1e-3) + Kt[3]], -1)
+        r2 = (proj - x2d_t[rows_idx]).norm(dim=-1) / h_t[rows_idx, None] * 100
+        l2 = (_huber(r2, config.huber_2d) * c2d_t[rows_idx]).sum(-1)
+        rel = kp3 - kp3[:, list(_HIPS)].mean(1, keepdim=True)
+        r3 = (rel - w3d_t[rows_idx]).norm(dim=-1) * 100
+        l3 = (_huber(r3, config.huber_3d_cm) * c3d_t[rows_idx]).sum(-1)
+        return l2 + config.weight_3d * l3
+
+    def transl_of(R, hip):  # root translation putting the rest hip centre at `hip`
+        return hip - torch.einsum("bij,j->bi", R, t(rest_hip))
+
+    # --- stage 1: two orientation starts per row, fitted independently (mean shape)
+    idx2 = np.concatenate([np.arange(B), np.arange(B)])
+    R_start = torch.cat([t(R0), t(R0 @ flip)])
+    pose = torch.zeros(2 * B, len(bones), 3, requires_grad=True)
+    delta = torch.zeros(2 * B, 3, requires_grad=True)
+    hip = t(np.concatenate([hip0, hip0])).clone().requires_grad_(True)
+    opt = torch.optim.Adam([pose, delta, hip], lr=config.learning_rate)
+    for _ in range(config.start_iterations):
+        opt.zero_grad()
+        R = _exp(delta) @ R_start
+        kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs0, rbp0, transl=transl_of(R, hip), global_rotation=R)
+        loss = data_loss(kp3, idx2) + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum((1, 2))
+        loss.sum().backward()
+        opt.step()
+    with torch.no_grad():
+        loss = loss.detach().reshape(2, B)
+        pick = (loss[1] < loss[0]).numpy()
+        sel = np.where(pick, np.arange(B) + B, np.arange(B))
+        R_init = (_exp(delta) @ R_start)[sel].detach()
+        pose_init, hip_init = pose[sel].detach(), hip[sel].detach()
+    # --- stage 2: whole tracks jointly, shape per track, temporal smoothness
+    n_tracks = len(people)
+    pose = pose_init.clone().requires_grad_(True)
+    delta = torch.zeros(B, 3, requires_grad=True)
+    hip = hip_init.clone().requires_grad_(True)
+    shape_logit = torch.zeros(n_tracks, 6, requires_grad=config.fit_shape)
+    params = [pose, delta, hip] + ([shape_logit] if config.fit_shape else [])
+    opt = torch.optim.Adam(params, lr=config.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(config.iterations, 1), eta_min=config.learning_rate * 0.05)
+    triples = _consecutive_triples(rp, rt)
+    track_t = torch.as_tensor(track)
+    all_rows = np.arange(B)
+    for _ in range(config.iterations):
+        opt.zero_grad()
+        phen = torch.sigmoid(shape_logit)
+        coeffs, rbp = model.shape_coefficients(phen)
+        R = _exp(delta) @ R_init
+        transl = transl_of(R, hip)
+        kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
+        loss = data_loss(kp3, all_rows).sum()
+        loss = loss + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum()
+        loss = loss + config.weight_shape_prior * (((phen - 0.5) / 0.25) ** 2).sum()
+        if len(triples):
+            a, b, c = (torch.as_tensor(triples[:, k]) for k in range(3))
+            acc = lambda x: x[a] - 2 * x[b] + x[c]
+            loss = loss + config.weight_smooth_transl * (acc(transl * 100) ** 2).sum()
+            loss = loss + config.weight_smooth_pose * ((acc(pose) ** 2).sum() + (acc(R) ** 2).sum())
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        phen = torch.sigmoid(shape_logit)
+        coeffs, rbp = model.shape_coefficients(phen)
+        R = _exp(delta) @ R_init
+        transl = transl_of(R, hip)
+        full = _full_pose(pose, bones, J)
+        kp3 = model.keypoints(full, coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R).numpy()
+        orient = _log(R).numpy()
+    proj = np.stack([K.fx * kp3[..., 0] / kp3[..., 2] + K.cx, K.fy * kp3[..., 1] / kp3[..., 2] + K.cy], -1)
+    confident = c2d >= config.min_confidence
+    err = np.linalg.norm(proj - x2d, axis=-1)
+    n_conf = confident.sum(-1)
+    with np.errstate(all="ignore"):
+        residual = np.where(n_conf > 0, (err * confident).sum(-1) / n_conf, np.nan)
+    relative = residual / height
+    is_obs = observed[rp, rt]
+    bad = is_obs & ((n_conf < config.min_keypoints) | ~(relative <= config.max_residual) | (kp3[..., 2] <= 0).any(-1))
+    out.body_pose[rp, rt] = full.numpy()
+    out.global_orient[rp, rt] = orient
+    out.transl[rp, rt] = transl.numpy()
+    out.phenotype[people] = phen.numpy()
+    out.residual_px[rp, rt] = np.where(is_obs, residual, np.nan)
+    out.relative_residual[rp, rt] = np.where(is_obs, relative, np.nan)
+    out.flagged[rp, rt] = bad
+    out.fitted[rp, rt] = ~bad & (kp3[..., 2] > 0).all(-1)
+
+
+def _box_height(x2d, c2d) -> np.ndarray:
+    """(B,) height of the box of the keypoints with confidence > 0 (at least 20 px)."""
+    y = np.where(c2d > 0, x2d[..., 1], np.nan)
+    with warnings.catch_warnings():  # rows without keypoints give NaN, replaced below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        h = np.nanmax(y, -1) - np.nanmin(y, -1)
+    return np.maximum(np.nan_to_num(h, nan=20.0), 20.0).astype(np.float32)
+
+
+def _huber(r: torch.Tensor, delta: float) -> torch.Tensor:
+    return torch.where(r < delta, 0.5 * r ** 2, delta * (r - 0.5 * delta))
+
+
+def _full_pose(sub_pose: torch.Tensor, bones: list[int], J: int) -> torch.Tensor:
+    full = torch.zeros(sub_pose.shape[0], J, 3, dtype=sub_pose.dtype)
+    full[:, bones] = sub_pose
+    return full
+
+
+def _exp(rotvec: torch.Tensor) -> torch.Tensor:
+    return roma.rotvec_to_rotmat(rotvec)
+
+
+def _log(R: torch.Tensor) -> torch.Tensor:
+    return roma.rotmat_to_rotvec(R)
+
+
+def _consecutive_triples(rp: np.ndarray, rt: np.ndarray) -> np.ndarray:
+    """(M, 3) row indices (i-1, i, i+1) of three consecutive frames of one track."""
+    i = np.arange(1, len(rp) - 1)
+    ok = (rp[i - 1] == rp[i]) & (rp[i + 1] == rp[i]) & (rt[i] - rt[i - 1] == 1) & (rt[i + 1] - rt[i] == 1)
+    i = i[ok]
+    return np.stack([i - 1, i, i + 1], 1) if len(i) else np.zeros((0, 3), np.int64)

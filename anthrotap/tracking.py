@@ -1,0 +1,188 @@
+"""Person identity over time: per-frame detections -> person tracks (the paper's p).
+
+Frame by frame, each live track predicts where its keypoints go (constant velocity) and is
+matched to the frame's detections by Hungarian assignment on a cost that mixes the mean
+keypoint distance (in units of the person's box diagonal) and 1 - box IoU. Matches costlier
+than ``max_cost`` are refused. A track unseen for more than ``max_gap`` frames ends; shorter
+gaps are bridged (same identity; the frames are marked ``bridged``). Tracks observed in fewer
+than ``min_track_frames`` frames are dropped. Near-duplicate detections of one person in a frame
+are merged first.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.optimize import linear_sum_assignment
+
+from .detection import Detections, keypoint_boxes
+
+__all__ = ["TrackingConfig", "PersonTracks", "track_people", "box_iou", "bridged_frames", "predicted_boxes"]
+
+_BIG = 1e6
+
+
+class TrackingConfig(BaseModel):
+    """Identity tracking stage settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    max_cost: float = Field(1.0, gt=0, description="refuse matches above this cost")
+    iou_weight: float = Field(0.5, ge=0, description="weight of (1 - box IoU) in the cost")
+    max_gap: int = Field(15, ge=0, description="bridge gaps up to this many frames; longer ones end the track")
+    min_track_frames: int = Field(10, ge=1, description="drop tracks observed in fewer frames")
+    min_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below this do not count for matching")
+    duplicate_distance: float = Field(0.15, ge=0, description="merge detections closer than this (box diagonals)")
+
+
+@dataclass
+class PersonTracks:
+    """Keypoints per person track; P tracks over T frames."""
+
+    keypoints: np.ndarray  #: (P, T, 33, 2) float32 pixel xy, NaN where not observed
+    confidence: np.ndarray  #: (P, T, 33) float32, 0 where not observed
+    world: np.ndarray  #: (P, T, 33, 3) float32 metric hip-centred landmarks, NaN where not observed
+    observed: np.ndarray  #: (P, T) bool, detected in frame t
+    bridged: np.ndarray  #: (P, T) bool, inside a bridged gap (identity kept, no detection)
+
+    @property
+    def n_people(self) -> int:
+        return int(self.observed.shape[0])
+
+    @property
+    def span(self) -> np.ndarray:
+        """(P, T) bool: observed or bridged."""
+        return self.observed | self.bridged
+
+
+def box_iou(a, b) -> np.ndarray:
+    """IoU of boxes a (..., 4) and b (..., 4) (x0, y0, x1, y1), broadcast; NaN boxes give 0."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    inter = iw * ih
+    union = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1]) + (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1]) - inter
+    with np.errstate(all="ignore"):
+        iou = inter / union
+    return np.nan_to_num(iou, nan=0.0)
+
+
+def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight) -> np.ndarray:
+    """(A, B) cost between A predicted people and B detections."""
+    both = pred_ok[:, None] & det_ok[None]  # (A, B, K)
+    dist = np.linalg.norm(np.nan_to_num(pred_kp[:, None] - det_kp[None]), axis=-1)
+    n = both.sum(-1)
+    diag = np.hypot(pred_box[:, 2] - pred_box[:, 0], pred_box[:, 3] - pred_box[:, 1])
+    with np.errstate(all="ignore"):
+        mean = (dist * both).sum(-1) / n / np.maximum(diag, 1.0)[:, None]
+    cost = np.where(n >= 3, mean, _BIG) + iou_weight * (1 - box_iou(pred_box[:, None], det_box[None]))
+    return cost
+
+
+def _merge_duplicates(kp, ok, conf, boxes, threshold) -> list[int]:
+    """Indices of the detections to keep in one frame (the more confident of near-duplicates)."""
+    order = np.argsort(-conf.mean(-1))
+    keep: list[int] = []
+    for m in order:
+        if not keep:
+            keep.append(int(m))
+            continue
+        cost = _pair_cost(kp[keep], ok[keep], boxes[keep], kp[m:m + 1], ok[m:m + 1], boxes[m:m + 1], 0.0)[:, 0]
+        if not (cost < threshold).any():
+            keep.append(int(m))
+    return keep
+
+
+def track_people(detections: Detections, config: TrackingConfig | None = None) -> PersonTracks:
+    """Link per-frame detections into person tracks.
+
+    Returns
+    -------
+    PersonTracks, ordered by first frame.
+    """
+    config = config or TrackingConfig()
+    T = detections.n_frames
+    boxes_all = keypoint_boxes(detections.keypoints, detections.confidence, config.min_confidence)  # (T, M, 4)
+    ok_all = (detections.confidence >= config.min_confidence) & np.isfinite(detections.keypoints).all(-1)
+    tracks: list[dict] = []  # each: frames {t: m}, last kp, velocity, last t
+    for t in range(T):
+        n = int(detections.count[t])
+        kp, ok = detections.keypoints[t, :n].astype(np.float64), ok_all[t, :n]
+        boxes = boxes_all[t, :n]
+        valid = [m for m in range(n) if np.isfinite(boxes[m]).all() and ok[m].sum() >= 3]
+        valid = [valid[i] for i in _merge_duplicates(kp[valid], ok[valid], detections.confidence[t, valid],
+                                                     boxes[valid], config.duplicate_distance)] if valid else []
+        live = [tr for tr in tracks if t - tr["last_t"] <= config.max_gap + 1]
+        matched_det: set[int] = set()
+        if live and valid:
+            pred_kp = np.stack([tr["kp"] + tr["vel"] * (t - tr["last_t"]) for tr in live])
+            pred_ok = np.stack([tr["ok"] for tr in live])
+            pred_box = np.stack([tr["box"] + np.tile(tr["vel_c"], 2) * (t - tr["last_t"]) for tr in live])
+            cost = _pair_cost(pred_kp, pred_ok, pred_box, kp[valid], ok[valid], boxes[valid], config.iou_weight)
+            rows, cols = linear_sum_assignment(np.minimum(cost, _BIG))
+            for r, c in zip(rows, cols):
+                if cost[r, c] <= config.max_cost:
+                    _update(live[r], t, valid[c], kp[valid[c]], ok[valid[c]], boxes[valid[c]])
+                    matched_det.add(valid[c])
+        for m in valid:
+            if m not in matched_det:
+                tracks.append({"frames": {}, "last_t": t, "kp": kp[m], "ok": ok[m], "box": boxes[m],
+                               "vel": np.zeros_like(kp[m]), "vel_c": np.zeros(2)})
+                _update(tracks[-1], t, m, kp[m], ok[m], boxes[m])
+    tracks = [tr for tr in tracks if len(tr["frames"]) >= config.min_track_frames]
+    return _dense(tracks, detections, config.max_gap)
+
+
+def _update(track: dict, t: int, m: int, kp, ok, box) -> None:
+    dt = t - track["last_t"]
+    if dt > 0:
+        both = ok & track["ok"]
+        vel = np.where(both[:, None], (kp - track["kp"]) / dt, 0.0)
+        centre = lambda b: np.array([(b[0] + b[2]) / 2, (b[1] + b[3]) / 2])
+        vel_c = (centre(box) - centre(track["box"])) / dt
+        track["vel"] = 0.5 * track["vel"] + 0.5 * vel  # smoothed, damps jitter
+        track["vel_c"] = 0.5 * track["vel_c"] + 0.5 * vel_c
+        track["kp"] = np.where(ok[:, None], kp, track["kp"] + track["vel"] * dt)
+        track["ok"] = ok | track["ok"]
+    track["box"] = box
+    track["last_t"] = t
+    track["frames"][t] = m
+
+
+def _dense(tracks: list[dict], detections: Detections, max_gap: int) -> PersonTracks:
+    P, T = len(tracks), detections.n_frames
+    K = detections.keypoints.shape[2]
+    kp = np.full((P, T, K, 2), np.nan, np.float32)
+    conf = np.zeros((P, T, K), np.float32)
+    world = np.full((P, T, K, 3), np.nan, np.float32)
+    observed = np.zeros((P, T), bool)
+    for p, tr in enumerate(sorted(tracks, key=lambda tr: min(tr["frames"]))):
+        for t, m in tr["frames"].items():
+            kp[p, t], conf[p, t], world[p, t] = detections.keypoints[t, m], detections.confidence[t, m], detections.world[t, m]
+            observed[p, t] = True
+    return PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap))
+
+
+def bridged_frames(observed: np.ndarray, max_gap: int) -> np.ndarray:
+    """(P, T) bool: unobserved frames inside gaps of at most ``max_gap`` frames between observations."""
+    bridged = np.zeros_like(observed)
+    for p in range(observed.shape[0]):
+        idx = np.flatnonzero(observed[p])
+        for a, b in zip(idx[:-1], idx[1:]):
+            if 1 < b - a <= max_gap + 1:
+                bridged[p, a + 1:b] = True
+    return bridged
+
+
+def predicted_boxes(tracks: PersonTracks, min_confidence: float = 0.3) -> np.ndarray:
+    """(P, T, 4) boxes: observed where detected, linearly interpolated inside bridged gaps, NaN elsewhere."""
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence, min_confidence)
+    out = np.full_like(boxes, np.nan)
+    for p in range(tracks.n_people):
+        idx = np.flatnonzero(tracks.observed[p] & np.isfinite(boxes[p]).all(-1))
+        if len(idx) == 0:
+            continue
+        span = np.flatnonzero(tracks.span[p])
+        for c in range(4):
+            out[p, span, c] = np.interp(span, idx, boxes[p, idx, c])
+    return out
