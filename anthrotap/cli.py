@@ -1,4 +1,4 @@
-"""Command-line interface: ``anthrotap demo`` (the bundled default job)."""
+"""Command-line interface: ``anthrotap prepare | demo | annotate | convert-hmr``."""
 
 import logging
 from pathlib import Path
@@ -45,6 +45,68 @@ def demo(
     for key, value in summary["outputs"].items():
         if key != "tracks_exported":
             typer.echo(f"  {key}: {value}")
+
+
+@app.command()
+def annotate(
+    paths: list[Path] = typer.Argument(..., help="video files or frame folders"),
+    out: Path = typer.Option(Path("outputs/annotate"), help="output root"),
+    backend: str = typer.Option("fit", help="mesh recovery backend: fit | precomputed"),
+    precomputed: Path = typer.Option(None, help="schema .npz of precomputed HMR results (one video)"),
+    smpl_model: Path = typer.Option(None, help="converted SMPL .npz for SMPL results"),
+    max_side: int = typer.Option(640, help="decode frames to this longest side"),
+    max_frames: int = typer.Option(None, help="only the first frames"),
+) -> None:
+    """Annotate real videos in process: meshes, tracks, visibility, filtering, .npy + overlays."""
+    from .annotate import AnnotateConfig, annotate_video
+    from .errors import AnthroTAPError
+    from .mesh_recovery import MeshRecoveryConfig
+    from .video import DecodeConfig
+
+    config = AnnotateConfig(decode=DecodeConfig(max_side=max_side, max_frames=max_frames),
+                            mesh_recovery=MeshRecoveryConfig(backend=backend, precomputed_path=precomputed,
+                                                             smpl_model_path=smpl_model))
+    failed = 0
+    for path in paths:
+        try:
+            s = annotate_video(path, out, config)
+        except AnthroTAPError as exc:  # one bad video never stops the others
+            failed += 1
+            typer.echo(f"FAILED {exc}", err=True)
+            continue
+        typer.echo(f"{path}: {s['frames']} frames, {s['people']} people, "
+                   f"{s['tracks_kept']}/{s['tracks']} tracks kept -> {s['outputs']['labels']}")
+    raise typer.Exit(1 if failed else 0)
+
+
+@app.command("convert-hmr")
+def convert_hmr(
+    source: Path = typer.Argument(..., help="PHALP/4D-Humans .pkl or TokenHMR demo tensors (.pkl/.npz)"),
+    out: Path = typer.Argument(..., help="schema .npz to write"),
+    kind: str = typer.Option("phalp", help="phalp | tokenhmr"),
+    height: int = typer.Option(None, help="video height (phalp)"),
+    width: int = typer.Option(None, help="video width (phalp)"),
+    trust_pickle: bool = typer.Option(False, "--trust-pickle", help="allow unpickling (pickles run code)"),
+) -> None:
+    """Convert HMR results to the anthrotap-hmr-v1 .npz schema."""
+    import numpy as np
+
+    from .hmr_import import convert_phalp, convert_tokenhmr, read_pickle, save_hmr_npz
+
+    if source.suffix == ".npz":
+        with np.load(source, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    else:
+        data = read_pickle(source, trust=trust_pickle)
+    if kind == "phalp":
+        if height is None or width is None:
+            raise typer.BadParameter("--height and --width are needed for PHALP results")
+        results = convert_phalp(data, (height, width))
+    elif kind == "tokenhmr":
+        results = convert_tokenhmr(data)
+    else:
+        raise typer.BadParameter(f"kind: expected phalp or tokenhmr, got {kind!r}")
+    typer.echo(f"wrote {save_hmr_npz(out, results)} ({len(results['frame'])} rows)")
 
 
 if __name__ == "__main__":

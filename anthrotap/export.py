@@ -26,6 +26,8 @@ __all__ = [
     "tapvid_entry",
     "save_tapvid_pickle",
     "write_overlay_video",
+    "draw_mesh_points",
+    "write_mesh_overlay_video",
     "draw_overlay",
     "safe_name",
     "write_video",
@@ -200,6 +202,49 @@ def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: i
     colours = _colours(len(tracks))
     overlay = (draw_overlay(frames[t], tracks, visible, t, colours, trail) for t in range(dims["T"]))
     return _write_frames(path, overlay, (dims["W"], dims["H"]), fps)
+
+
+def draw_mesh_points(frame, points, person, colours, alpha: float = 0.5) -> np.ndarray:
+    """Blend projected mesh points over a frame, one colour per person.
+
+    frame : (H, W, 3) uint8 RGB; points : (M, 2) pixel xy (NaN skipped); person : (M,) int;
+    colours : (P, 3) uint8.
+    """
+    H, W = frame.shape[:2]
+    ok = np.isfinite(points).all(-1)
+    xy = np.round(points[ok]).astype(np.int64)
+    inside = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
+    xy, who = xy[inside], np.asarray(person)[ok][inside]
+    layer = frame.copy()
+    layer[xy[:, 1], xy[:, 0]] = colours[who]
+    layer = cv2.dilate(layer, np.ones((2, 2), np.uint8)) if len(xy) else layer
+    mask = np.zeros((H, W), bool)
+    mask[xy[:, 1], xy[:, 0]] = True
+    mask = cv2.dilate(mask.astype(np.uint8), np.ones((2, 2), np.uint8)).astype(bool)
+    out = frame.copy()
+    out[mask] = (alpha * layer[mask] + (1 - alpha) * frame[mask]).astype(np.uint8)
+    return out
+
+
+def write_mesh_overlay_video(path, frames, mesh_points, tracked, fps: float) -> Path:
+    """Write an mp4 with each person's projected mesh points blended over the frames.
+
+    frames : (T, H, W, 3) uint8 RGB; mesh_points : (P, T, M, 2) pixel xy; tracked : (P, T) bool
+    """
+    dims: dict = {}
+    frames = as_array(frames, "frames", "T,H,W,3", dims)
+    pts = as_array(mesh_points, "mesh_points", "P,T,M,2", dims)
+    tracked = as_array(tracked, "tracked", "P,T", dims).astype(bool)
+    colours = _colours(dims["P"])
+
+    def frame_at(t):
+        people = np.flatnonzero(tracked[:, t])
+        if people.size == 0:
+            return frames[t]
+        return draw_mesh_points(frames[t], pts[people, t].reshape(-1, 2),
+                                np.repeat(people, dims["M"]), colours)
+
+    return _write_frames(path, (frame_at(t) for t in range(dims["T"])), (dims["W"], dims["H"]), fps)
 
 
 def safe_name(name: str) -> str:

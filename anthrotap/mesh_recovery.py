@@ -1,0 +1,170 @@
+"""Mesh recovery stage: per person track and frame, a posed body mesh in the camera frame.
+
+Backends (``MeshRecoveryConfig.backend``):
+- ``"fit"`` (default, offline, shipped models only): BlazePose people and landmarks
+  (:mod:`.detection`), identity tracking (:mod:`.tracking`), crop re-runs for missed people
+  (:mod:`.recall`), then Anny fitted to each track (:mod:`.fitting`).
+- ``"precomputed"``: results of an HMR method in the schema of :mod:`.hmr_import` (SMPL needs
+  ``smpl_model_path``; Anny parameters need nothing more).
+- The synthetic oracle (:func:`anthrotap.synth.oracle_meshes`) serves benchmarks.
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .body import BodyModel, load_body_model
+from .camera import Intrinsics
+from .detection import DetectionConfig, Detections, detect_people
+from .errors import InputError
+from .fitting import BodyFit, FitConfig, fit_people
+from .hmr_import import HmrResults, load_hmr_npz
+from .landmarks import BLAZEPOSE_TO_FIT
+from .recall import RecallConfig, recover_missed
+from .tracking import PersonTracks, TrackingConfig, track_people
+
+__all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr"]
+
+
+class MeshRecoveryConfig(BaseModel):
+    """Mesh recovery stage settings (one model per sub-step)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    backend: Literal["fit", "precomputed"] = "fit"
+    detection: DetectionConfig = DetectionConfig()
+    tracking: TrackingConfig = TrackingConfig()
+    recall: RecallConfig = RecallConfig()
+    fitting: FitConfig = FitConfig()
+    bridge_gaps: bool = Field(True, description="frames inside bridged gaps get the smoothed mesh and count as tracked")
+    precomputed_path: Path | None = Field(None, description="schema .npz for the precomputed backend")
+    smpl_model_path: Path | None = Field(None, description="converted SMPL .npz (precomputed SMPL results)")
+
+
+@dataclass
+class MeshSequence:
+    """Meshes of P person tracks over T frames."""
+
+    vertices: np.ndarray  #: (P, T, V, 3) float32 camera frame, NaN where not tracked
+    tracked: np.ndarray  #: (P, T) bool, a mesh exists and is trusted
+    faces: np.ndarray  #: (F, 3) int64
+    intrinsics: Intrinsics
+    body_model: str  #: "anny" or "smpl"
+    params: dict  #: arrays: body_pose (P,T,J,3), shape (P,S), global_orient (P,T,3), transl (P,T,3)
+    observed: np.ndarray  #: (P, T) bool, the person was detected (fit) or listed (precomputed)
+    flagged: np.ndarray  #: (P, T) bool, observed but the fit was rejected (see residuals)
+    residual_px: np.ndarray  #: (P, T) float32 fit error of confident keypoints, NaN unknown
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n_people(self) -> int:
+        return int(self.tracked.shape[0])
+
+    def people_per_frame(self) -> np.ndarray:
+        """(T,) int people with a trusted mesh in each frame."""
+        return self.tracked.sum(0)
+
+
+def _posed(body: BodyModel, fit: BodyFit, mask: np.ndarray) -> np.ndarray:
+    P, T = mask.shape
+    verts = np.full((P, T, body.n_vertices, 3), np.nan, np.float32)
+    for p in range(P):
+        ts = np.flatnonzero(mask[p])
+        if len(ts):
+            verts[p, ts] = body.posed_vertices(fit.body_pose[p, ts], fit.phenotype[p:p + 1],
+                                               fit.global_orient[p, ts], fit.transl[p, ts])
+    return verts
+
+
+def meshes_from_fit(tracks: PersonTracks, fit: BodyFit, intrinsics: Intrinsics, body: BodyModel,
+                    bridge_gaps: bool = True, stats: dict | None = None) -> MeshSequence:
+    """Fitted parameters -> meshes; trusted frames are fitted observed frames, plus bridged gaps."""
+    tracked = fit.fitted & (tracks.observed | (tracks.bridged if bridge_gaps else False))
+    params = {"body_pose": fit.body_pose, "shape": fit.phenotype, "global_orient": fit.global_orient,
+              "transl": fit.transl}
+    return MeshSequence(_posed(body, fit, tracked), tracked, body.faces, intrinsics, "anny", params,
+                        tracks.observed.copy(), fit.flagged.copy(), fit.residual_px.copy(), dict(stats or {}))
+
+
+def meshes_from_hmr(results: HmrResults, n_frames: int, frame_size_hw, smpl_model_path=None,
+                    body: BodyModel | None = None, source="<hmr results>") -> MeshSequence:
+    """Precomputed results (schema) -> meshes in pixels of frames of size ``frame_size_hw``.
+
+    Intrinsics are rescaled when the frames were decoded at another size than the results'.
+    """
+    H, W = (int(v) for v in frame_size_hw)
+    h0, w0 = (int(v) for v in results["image_size"])
+    sx, sy = W / w0, H / h0
+    if abs(sx - sy) > 0.01 * max(sx, sy):
+        raise InputError(f"{source}: results are for {w0}x{h0} frames but the video is {W}x{H} (aspect differs)")
+    fx, fy, cx, cy = results["intrinsics"]
+    K = Intrinsics(fx=fx * sx, fy=fy * sy, cx=(cx + 0.5) * sx - 0.5, cy=(cy + 0.5) * sy - 0.5, width=W, height=H)
+    if results["frame"].size and results["frame"].max() >= n_frames:
+        raise InputError(f"{source}: frame {int(results['frame'].max())} is past the video's {n_frames} frames")
+    ids = np.unique(results["person"])
+    P = len(ids)
+    p_of = np.searchsorted(ids, results["person"])
+    t_of = results["frame"]
+    tracked = np.zeros((P, n_frames), bool)
+    tracked[p_of, t_of] = True
+    J = results["body_pose"].shape[1]
+    body_pose = np.zeros((P, n_frames, J, 3), np.float32)
+    go = np.zeros((P, n_frames, 3), np.float32)
+    tr = np.zeros((P, n_frames, 3), np.float32)
+    body_pose[p_of, t_of], go[p_of, t_of], tr[p_of, t_of] = results["body_pose"], results["global_orient"], results["transl"]
+    shape = np.stack([np.median(results["betas"][p_of == p], 0) for p in range(P)]) if P else np.zeros((0, 10), np.float32)
+    if results["body_model"] == "smpl":
+        if smpl_model_path is None:
+            raise InputError(f"{source}: SMPL results need smpl_model_path (a converted SMPL .npz)")
+        from .smpl_model import load_smpl_model
+
+        model = load_smpl_model(str(smpl_model_path))
+        faces, V = model.faces, model.n_vertices
+        pose_fn = lambda p, ts: model.posed_vertices(body_pose[p, ts], shape[p:p + 1], go[p, ts], tr[p, ts])
+    else:
+        model = body or load_body_model()
+        faces, V = model.faces, model.n_vertices
+        pose_fn = lambda p, ts: model.posed_vertices(body_pose[p, ts], shape[p:p + 1], go[p, ts], tr[p, ts])
+    verts = np.full((P, n_frames, V, 3), np.nan, np.float32)
+    for p in range(P):
+        ts = np.flatnonzero(tracked[p])
+        verts[p, ts] = pose_fn(p, ts)
+    params = {"body_pose": body_pose, "shape": shape.astype(np.float32), "global_orient": go, "transl": tr}
+    return MeshSequence(verts, tracked, faces, K, str(results["body_model"]), params, tracked.copy(),
+                        np.zeros_like(tracked), np.full(tracked.shape, np.nan, np.float32),
+                        {"person_ids": ids.tolist()})
+
+
+def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None, intrinsics: Intrinsics | None = None,
+                   body: BodyModel | None = None, detections: Detections | None = None) -> MeshSequence:
+    """Run the configured backend on decoded frames.
+
+    Parameters
+    ----------
+    frames : (T, H, W, 3) uint8 RGB
+    fps : frame rate
+    intrinsics : camera of ``frames``; default :meth:`Intrinsics.default` (unknown camera)
+    detections : reuse detections computed before (fit backend)
+    """
+    config = config or MeshRecoveryConfig()
+    frames = np.asarray(frames)
+    T, H, W = frames.shape[:3]
+    if config.backend == "precomputed":
+        if config.precomputed_path is None:
+            raise InputError("mesh recovery: backend 'precomputed' needs precomputed_path")
+        return meshes_from_hmr(load_hmr_npz(config.precomputed_path), T, (H, W), config.smpl_model_path, body,
+                               config.precomputed_path)
+    K = intrinsics or Intrinsics.default(W, H)
+    body = body or load_body_model()
+    det = detections if detections is not None else detect_people(frames, fps, config.detection)
+    tracks = track_people(det, config.tracking)
+    tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall)
+    sel = BLAZEPOSE_TO_FIT
+    fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
+                     tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body, config.fitting)
+    stats = {"detected_per_frame": det.count.tolist(), "recall": recall_stats,
+             "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum())}
+    return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
