@@ -15,10 +15,12 @@ def main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every 
 
 @app.command()
 def prepare() -> None:
-    """Build the Anny body model cache inside the project (first run: minutes) and prune it."""
+    """Build the Anny body model cache (first run: minutes, then pruned) and the BlazePose bundle."""
     from .body import prepare_cache
+    from .pose_bundle import ensure_pose_bundle
 
     typer.echo(f"body model ready (cache {prepare_cache()})")
+    typer.echo(f"pose landmarker bundle ready ({ensure_pose_bundle()})")
 
 
 @app.command()

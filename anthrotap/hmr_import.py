@@ -41,7 +41,9 @@ _SHAPE_SIZE = {"smpl": 10, "anny": 6}
 
 
 class HmrResults(dict):
-    """The schema's arrays (a dict) after validation."""
+    """The schema's arrays (a dict) after validation; ``source`` names the file they came from."""
+
+    source: str = "<hmr results>"
 
 
 def rotmat_to_rotvec(R) -> np.ndarray:
@@ -64,6 +66,7 @@ def validate(arrays: dict, path="<hmr results>") -> HmrResults:
     if missing:
         _fail(path, f"missing keys {missing} (schema {HMR_FORMAT})")
     out = HmrResults()
+    out.source = str(path)
     if str(arrays["format"]) != HMR_FORMAT:
         _fail(path, f"format is {str(arrays['format'])!r}, expected {HMR_FORMAT!r}")
     model = str(arrays["body_model"])

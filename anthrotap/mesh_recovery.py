@@ -90,11 +90,12 @@ def meshes_from_fit(tracks: PersonTracks, fit: BodyFit, intrinsics: Intrinsics, 
 
 
 def meshes_from_hmr(results: HmrResults, n_frames: int, frame_size_hw, smpl_model_path=None,
-                    body: BodyModel | None = None, source="<hmr results>") -> MeshSequence:
+                    body: BodyModel | None = None) -> MeshSequence:
     """Precomputed results (schema) -> meshes in pixels of frames of size ``frame_size_hw``.
 
     Intrinsics are rescaled when the frames were decoded at another size than the results'.
     """
+    source = getattr(results, "source", "<hmr results>")
     H, W = (int(v) for v in frame_size_hw)
     h0, w0 = (int(v) for v in results["image_size"])
     sx, sy = W / w0, H / h0
@@ -155,8 +156,7 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     if config.backend == "precomputed":
         if config.precomputed_path is None:
             raise InputError("mesh recovery: backend 'precomputed' needs precomputed_path")
-        return meshes_from_hmr(load_hmr_npz(config.precomputed_path), T, (H, W), config.smpl_model_path, body,
-                               config.precomputed_path)
+        return meshes_from_hmr(load_hmr_npz(config.precomputed_path), T, (H, W), config.smpl_model_path, body)
     K = intrinsics or Intrinsics.default(W, H)
     body = body or load_body_model()
     det = detections if detections is not None else detect_people(frames, fps, config.detection)

@@ -83,7 +83,7 @@ class SmplModel:
         with torch.no_grad():
             for s in range(0, B, batch_size):
                 e = min(B, s + batch_size)
-                t = lambda a: torch.from_numpy(np.ascontiguousarray(a[s:e]))
+                t = lambda a: torch.from_numpy(np.array(a[s:e], np.float32))
                 res = self._model(betas=t(betas), body_pose=t(body_pose), global_orient=t(go), transl=t(tr))
                 out[s:e] = res.vertices.numpy()
         return out

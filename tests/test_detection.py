@@ -1,0 +1,60 @@
+"""mediapipe BlazePose through the locally built multi-person bundle, on the real Sports2D clip."""
+
+import zipfile
+
+import numpy as np
+import pytest
+
+from anthrotap.detection import CropDetector, DetectionConfig, detect_people, keypoint_boxes
+from anthrotap.landmarks import BLAZEPOSE_NAMES
+from anthrotap.pose_bundle import ensure_pose_bundle
+from anthrotap.tracking import box_iou
+from anthrotap.video import DecodeConfig, read_frames
+
+
+@pytest.fixture(scope="module")
+def clip(sample_video):
+    frames, fps = read_frames(sample_video, DecodeConfig(max_side=640, max_frames=90))
+    return frames[60:90], fps  # the walking person is in view here
+
+
+@pytest.fixture(scope="module")
+def detections(clip):
+    frames, fps = clip
+    return detect_people(frames, fps, DetectionConfig())
+
+
+def test_bundle_holds_both_models_with_metadata():
+    path = ensure_pose_bundle()
+    with zipfile.ZipFile(path) as bundle:
+        assert sorted(bundle.namelist()) == ["pose_detector.tflite", "pose_landmarks_detector.tflite"]
+        assert b"pose_detector" in bundle.read("pose_detector.tflite")  # metadata name written in
+
+
+def test_people_are_found_with_plausible_landmarks(clip, detections):
+    frames, _ = clip
+    T, H, W = frames.shape[:3]
+    assert detections.keypoints.shape[1:] == (detections.keypoints.shape[1], 33, 2)
+    assert (detections.count >= 1).mean() > 0.6  # the full-frame detector misses some frames (see docs)
+    t = int(np.argmax(detections.count >= 1))
+    kp, conf, world = detections.keypoints[t, 0], detections.confidence[t, 0], detections.world[t, 0]
+    ok = conf > 0.5
+    assert ok.sum() > 15
+    assert (kp[ok, 0] > -5).all() and (kp[ok, 0] < W + 5).all() and (kp[ok, 1] < H + 5).all()
+    hip = world[[BLAZEPOSE_NAMES.index("left_hip"), BLAZEPOSE_NAMES.index("right_hip")]].mean(0)
+    assert np.linalg.norm(hip) < 0.1  # world landmarks are hip-centred
+    sh = world[BLAZEPOSE_NAMES.index("left_shoulder")] - world[BLAZEPOSE_NAMES.index("left_hip")]
+    assert 0.3 < np.linalg.norm(sh) < 0.8  # metres
+    assert kp[BLAZEPOSE_NAMES.index("nose"), 1] < kp[BLAZEPOSE_NAMES.index("left_ankle"), 1]
+    assert np.isnan(detections.keypoints[detections.count == 0]).all()
+
+
+def test_crop_rerun_finds_the_person_again(clip, detections):
+    frames, _ = clip
+    t = int(np.argmax(detections.count >= 1))
+    box = keypoint_boxes(detections.keypoints[t, 0], detections.confidence[t, 0])
+    with CropDetector(frames) as crops:
+        found = crops.detect(t, box)
+        assert crops.detect(t, [-500, -500, -400, -400]) is None  # a box outside the frame
+    assert found is not None
+    assert box_iou(keypoint_boxes(found[0], found[1]), box) > 0.5

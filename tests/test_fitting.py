@@ -1,0 +1,83 @@
+"""Body keypoints (exact LBS shortcut) and Anny fitting on exact synthetic keypoints."""
+
+import numpy as np
+import pytest
+import torch
+
+from anthrotap.body_keypoints import KeypointModel
+from anthrotap.camera import project
+from anthrotap.fitting import FitConfig, fit_people
+from anthrotap.landmarks import BLAZEPOSE_NAMES, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP, COCO_NAMES, FIT_NAMES
+from anthrotap.synth import SceneConfig, generate_scene
+
+
+def test_landmark_maps_name_the_same_points():
+    assert [BLAZEPOSE_NAMES[i] for i in BLAZEPOSE_TO_COCO] == list(COCO_NAMES)
+    assert BLAZEPOSE_NAMES[BLAZEPOSE_TO_FIT[FIT_NAMES.index("left_big_toe")]] == "left_foot_index"
+    assert COCO_NAMES[COCO_FLIP[COCO_NAMES.index("left_knee")]] == "right_knee"
+    assert (COCO_FLIP[COCO_FLIP] == np.arange(17)).all()
+
+
+@pytest.fixture(scope="module")
+def keypoint_model(body):
+    return KeypointModel(body)
+
+
+def test_fast_keypoints_equal_the_full_mesh_regressor(body, keypoint_model, rng):
+    B = 3
+    pose = (rng.normal(size=(B, body.n_bones, 3)) * 0.3).astype(np.float32)
+    phen = rng.uniform(0.1, 0.9, (B, 6)).astype(np.float32)
+    orient = rng.normal(size=(B, 3)).astype(np.float32)
+    transl = rng.normal(size=(B, 3)).astype(np.float32)
+    reference = keypoint_model.from_vertices(body.posed_vertices(pose, phen, orient, transl))
+    coeffs, rest = keypoint_model.shape_coefficients(torch.from_numpy(phen))
+    fast = keypoint_model.keypoints(torch.from_numpy(pose), coeffs, rest, torch.from_numpy(orient),
+                                    torch.from_numpy(transl)).numpy()
+    np.testing.assert_allclose(fast, reference, atol=1e-5)
+
+
+def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
+    kp = keypoint_model.from_vertices(body.rest_vertices[None])[0]
+    names = keypoint_model.names
+    assert kp[names.index("left_shoulder"), 0] > 0 > kp[names.index("right_shoulder"), 0]  # person's left = image right
+    assert kp[names.index("nose"), 2] < kp[names.index("left_ear"), 2]  # nose nearer the camera
+    assert kp[names.index("nose"), 1] < kp[names.index("left_ankle"), 1]  # y down
+
+
+@pytest.fixture(scope="module")
+def exact_fit(body, keypoint_model):
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=16, seed=2), body)
+    P, T = scene.vertices.shape[:2]
+    k3 = np.stack([keypoint_model.from_vertices(scene.vertices[p]) for p in range(P)])
+    k2, _ = project(k3, scene.intrinsics)
+    world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
+    conf = np.ones(k2.shape[:3], np.float32)
+    observed = np.ones((P, T), bool)
+    observed[0, 6:9] = False  # a gap: only smoothness fills it
+    k2[0, 6:9] = np.nan
+    conf[1, 12] = 0.0  # a frame with no confident keypoint is flagged
+    fit = fit_people(k2, conf, world, observed, np.ones((P, T), bool), scene.intrinsics, body, FitConfig())
+    return scene, fit, observed
+
+
+def test_fit_to_exact_keypoints_recovers_the_meshes(body, exact_fit):
+    scene, fit, observed = exact_fit
+    errors = []
+    for p in range(scene.vertices.shape[0]):
+        ts = np.flatnonzero(observed[p] & fit.fitted[p])
+        verts = body.posed_vertices(fit.body_pose[p, ts], fit.phenotype[p:p + 1], fit.global_orient[p, ts],
+                                    fit.transl[p, ts])
+        e = np.linalg.norm(project(verts, scene.intrinsics)[0] - project(scene.vertices[p, ts], scene.intrinsics)[0], axis=-1)
+        errors.append(np.median(e) * 256 / max(scene.intrinsics.width, scene.intrinsics.height))
+    assert max(errors) < 1.5, errors  # px at the 256 scale
+    assert np.nanmedian(fit.residual_px) < 3.0
+
+
+def test_shape_is_one_per_track_and_gaps_and_bad_frames_are_reported(exact_fit):
+    scene, fit, observed = exact_fit
+    assert fit.phenotype.shape == (2, 6) and ((fit.phenotype > 0) & (fit.phenotype < 1)).all()
+    assert fit.flagged[1, 12] and not fit.fitted[1, 12]
+    assert fit.fitted[0, 6:9].all() and np.isnan(fit.residual_px[0, 6:9]).all()  # gap filled, no residual
+    # the filled gap lies between its neighbours
+    z = fit.transl[0, 5:10, 2]
+    assert min(z[0], z[-1]) - 0.2 < z[2] < max(z[0], z[-1]) + 0.2

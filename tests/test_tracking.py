@@ -1,0 +1,63 @@
+"""Identity tracking on hand-made detections: crossing people, gaps, short tracks, duplicates."""
+
+import numpy as np
+
+from anthrotap.detection import Detections, keypoint_boxes
+from anthrotap.tracking import TrackingConfig, box_iou, bridged_frames, track_people
+
+
+def _person(centre, height=100.0, n=33, seed=0):
+    """33 keypoints spread over a box of the given height around ``centre``."""
+    rng = np.random.default_rng(seed)
+    offsets = rng.uniform(-0.5, 0.5, (n, 2)) * np.array([0.4 * height, height])
+    return (np.asarray(centre) + offsets).astype(np.float32)
+
+
+def _detections(frames):
+    """frames: list of lists of (xy (33,2)) -> Detections with confidence 1."""
+    return Detections.from_lists([[(xy, np.ones(33, np.float32), np.zeros((33, 3), np.float32)) for xy in f]
+                                  for f in frames])
+
+
+def test_two_people_walking_past_each_other_keep_identities():
+    frames = []
+    for t in range(40):
+        a = _person((100 + 5 * t, 200), seed=1)
+        b = _person((400 - 5 * t, 220), seed=2)
+        frames.append([b, a] if t % 2 else [a, b])  # detector order changes every frame
+    tracks = track_people(_detections(frames))
+    assert tracks.n_people == 2
+    assert tracks.observed.all()
+    # identity 0 starts on the left and keeps moving right
+    x = np.nanmean(tracks.keypoints[..., 0], axis=-1)
+    assert (np.diff(x[np.argmin(x[:, 0])]) > 0).all()
+    assert (np.diff(x[np.argmax(x[:, 0])]) < 0).all()
+
+
+def test_short_gap_is_bridged_and_long_gap_splits():
+    short = [[_person((100 + 3 * t, 200))] if not 10 <= t < 15 else [] for t in range(40)]
+    tracks = track_people(_detections(short), TrackingConfig(max_gap=6))
+    assert tracks.n_people == 1
+    assert tracks.bridged[0, 10:15].all() and tracks.bridged.sum() == 5
+    long_gap = [[_person((100 + 3 * t, 200))] if not 10 <= t < 30 else [] for t in range(45)]
+    tracks = track_people(_detections(long_gap), TrackingConfig(max_gap=6))
+    assert tracks.n_people == 2
+    assert not tracks.bridged.any()
+
+
+def test_short_tracks_are_dropped_and_duplicates_merged():
+    frames = [[_person((100, 200)), _person((101, 201))] + ([_person((500, 200), seed=3)] if t < 4 else [])
+              for t in range(30)]
+    tracks = track_people(_detections(frames), TrackingConfig(min_track_frames=10))
+    assert tracks.n_people == 1  # the duplicate is merged, the 4-frame person dropped
+    assert tracks.observed.sum() == 30
+
+
+def test_box_iou_and_bridged_frames():
+    assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == 1.0
+    assert box_iou([0, 0, 10, 10], [5, 0, 15, 10]) == 50 / 150
+    assert box_iou([0, 0, 1, 1], [np.nan] * 4) == 0.0
+    obs = np.array([[1, 0, 0, 1, 0, 0, 0, 0, 1]], bool)
+    np.testing.assert_array_equal(bridged_frames(obs, 2)[0], [0, 1, 1, 0, 0, 0, 0, 0, 0])
+    kp = np.array([[[0, 0], [10, 20], [5, 5]]], np.float32)
+    np.testing.assert_allclose(keypoint_boxes(kp, np.array([[1, 1, 0.1]]))[0], [0, 0, 10, 20])
