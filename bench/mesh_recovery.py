@@ -1,0 +1,154 @@
+"""Mesh-recovery benchmark: the default backend (BlazePose + tracking + Anny fitting) measured on
+rendered synthetic scenes against exact ground truth and on the real Sports2D clip.
+
+Synthetic ("person" render style, so that the detector fires): detector keypoint error, vertex
+reprojection error at the 256-px scale, frames with a mesh, and the label-quality figures of
+the whole pipeline next to those of the oracle mesh source on the same scene.
+Real clip: people found per frame, share of frames with each person fitted, fit residual,
+overlay video. Speed: detection frames/s and fitting person-frames/s at 640x360, medians.
+
+    .venv/bin/python bench/mesh_recovery.py [--frames 60] [--json out.json] [--out outputs/bench_mesh]
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from anthrotap.annotate import AnnotateConfig, annotate_video
+from anthrotap.body import load_body_model
+from anthrotap.body_keypoints import KeypointModel
+from anthrotap.camera import project
+from anthrotap.detection import detect_people
+from anthrotap.fitting import fit_people
+from anthrotap.flow import compute_flows
+from anthrotap.landmarks import BLAZEPOSE_TO_FIT
+from anthrotap.mesh_recovery import MeshRecoveryConfig, meshes_from_fit
+from anthrotap.pipeline import TrackConfig, annotate_meshes, sample_track_vertices
+from anthrotap.recall import recover_missed
+from anthrotap.synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene
+from anthrotap.synth.evaluate import ground_truth_tracks, label_quality
+from anthrotap.tracking import track_people
+from anthrotap.video import DecodeConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENES = {"1p": dict(n_people=1, seed=2), "2p": dict(n_people=2, seed=7, depth_range_m=(4.0, 6.0)),
+          "2p occluder": dict(n_people=2, seed=8, n_occluders=1)}
+
+
+def align_to_truth(meshes, scene):
+    """Reorder recovered people to the scene's people (Hungarian on mean 2D vertex distance)."""
+    Pg, T = scene.vertices.shape[:2]
+    pick = np.arange(0, scene.vertices.shape[2], 50)
+    gt, _ = project(scene.vertices[:, :, pick], scene.intrinsics)
+    est, _ = project(meshes.vertices[:, :, pick], scene.intrinsics)
+    cost = np.full((max(meshes.n_people, 1), Pg), 1e9)
+    for p in range(meshes.n_people):
+        for g in range(Pg):
+            both = meshes.tracked[p]
+            if both.any():
+                cost[p, g] = np.nanmean(np.linalg.norm(est[p, both] - gt[g, both], axis=-1))
+    verts = np.full(scene.vertices.shape, np.nan, np.float32)
+    tracked = np.zeros((Pg, T), bool)
+    rows, cols = linear_sum_assignment(cost)
+    for r, c in zip(rows, cols):
+        if r < meshes.n_people and cost[r, c] < 1e8:
+            verts[c], tracked[c] = meshes.vertices[r], meshes.tracked[r]
+    return verts, tracked, rows, cols
+
+
+def synthetic(body, name, scene_kw, frames, ids):
+    scene = generate_scene(SceneConfig(n_frames=frames, **scene_kw), body)
+    video = render_scene(scene, body.rest_vertices, style="person")
+    t0 = time.perf_counter()
+    det = detect_people(video, scene.config.fps)
+    t_det = time.perf_counter() - t0
+    tracks = track_people(det)
+    tracks, _ = recover_missed(video, tracks)
+    sel = BLAZEPOSE_TO_FIT
+    t0 = time.perf_counter()
+    fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
+                     tracks.observed, tracks.span, scene.intrinsics, body)
+    t_fit = time.perf_counter() - t0
+    meshes = meshes_from_fit(tracks, fit, scene.intrinsics, body)
+    verts, tracked, rows, cols = align_to_truth(meshes, scene)
+    km = KeypointModel(body)
+    scale = 256.0 / max(scene.config.width, scene.config.height)
+    kp_err, v_err = [], []
+    for r, c in zip(rows, cols):
+        if r >= meshes.n_people:
+            continue
+        gt_kp, _ = project(km.from_vertices(scene.vertices[c]), scene.intrinsics)
+        obs = tracks.observed[r]
+        conf = tracks.confidence[r][:, sel] > 0.5
+        e = np.linalg.norm(tracks.keypoints[r][:, sel] - gt_kp, axis=-1)[obs & conf.any(1)]
+        kp_err.append(e[conf[obs & conf.any(1)]])
+        ok = tracked[c]
+        pv, _ = project(verts[c, ok], scene.intrinsics)
+        pg, _ = project(scene.vertices[c, ok], scene.intrinsics)
+        v_err.append(np.linalg.norm(pv - pg, axis=-1).ravel() * scale)
+    flows = compute_flows(video)
+    truth = ground_truth_tracks(scene, ids)
+    fitted = label_quality(annotate_meshes(verts, tracked, scene.faces, scene.intrinsics, ids, flows=flows), truth,
+                           (scene.config.height, scene.config.width))
+    oracle = oracle_meshes(scene, body, OracleConfig(seed=1))
+    reference = label_quality(annotate_meshes(oracle.vertices, oracle.tracked, scene.faces, scene.intrinsics, ids,
+                                              flows=flows), truth, (scene.config.height, scene.config.width))
+    cat = lambda xs: np.concatenate(xs) if xs else np.array([np.nan])
+    return {
+        "scene": name, "people": int(scene.vertices.shape[0]), "tracks_found": meshes.n_people,
+        "frames_with_mesh_share": float(tracked.mean()),
+        "keypoint_error_px_median": float(np.median(cat(kp_err))),
+        "vertex_error_256_median": float(np.median(cat(v_err))), "vertex_error_256_mean": float(np.mean(cat(v_err))),
+        "detection_fps": frames / t_det, "fit_person_frames_per_s": float(tracks.span.sum() / t_fit),
+        "fit": {k: fitted[k] for k in ("erroneous_removed", "good_kept", "tracks_kept")} | {
+            "delta_avg_after": fitted["after"]["delta_avg"], "erroneous_share_after": fitted["after"]["erroneous_share"]},
+        "oracle": {k: reference[k] for k in ("erroneous_removed", "good_kept", "tracks_kept")} | {
+            "delta_avg_after": reference["after"]["delta_avg"],
+            "erroneous_share_after": reference["after"]["erroneous_share"]},
+    }
+
+
+def real_clip(out: Path):
+    video = ROOT / "data" / "samples" / "sports2d_demo.mp4"
+    s = annotate_video(video, out, AnnotateConfig(decode=DecodeConfig(max_side=640)))
+    ppf = np.bincount(s["people_per_frame"], minlength=3).tolist()
+    detected = np.bincount(s["mesh_recovery_stats"]["detected_per_frame"], minlength=3).tolist()
+    n = s["frames"]
+    return {"frames": n, "detected_people_per_frame_hist": detected, "meshed_people_per_frame_hist": ppf,
+            "tracks": s["people"], "share_of_frames_fitted_per_track": [round(v / n, 3) for v in s["frames_with_mesh_per_person"]],
+            "fit_residual_px_median": s["fit_residual_px_median"], "flagged_frames": s["flagged_frames"],
+            "recall": s["mesh_recovery_stats"]["recall"], "seconds": s["seconds"],
+            "mesh_recovery_person_frames_per_s": float(sum(s["observed_frames_per_person"]) / s["seconds"]["mesh_recovery"]),
+            "overlay": s["outputs"]["mesh_overlay"], "tracks_overlay": s["outputs"]["overlay"]}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
+    args = parser.parse_args()
+    body = load_body_model()
+    ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))
+    rows = [synthetic(body, name, kw, args.frames, ids) for name, kw in SCENES.items()]
+    print(f"{'scene':12s} {'found':>5s} {'mesh%':>6s} {'kp px':>6s} {'v@256':>6s} {'det fps':>7s} {'fit pf/s':>8s} | "
+          f"{'removed':>7s} {'kept':>5s} {'d_avg':>5s} {'err%':>5s} | oracle {'removed':>7s} {'kept':>5s} {'d_avg':>5s} {'err%':>5s}")
+    for r in rows:
+        f, o = r["fit"], r["oracle"]
+        print(f"{r['scene']:12s} {r['tracks_found']:>2d}/{r['people']:<2d} {r['frames_with_mesh_share']:6.2f} "
+              f"{r['keypoint_error_px_median']:6.1f} {r['vertex_error_256_median']:6.2f} {r['detection_fps']:7.1f} "
+              f"{r['fit_person_frames_per_s']:8.1f} | {f['erroneous_removed']:7.3f} {f['good_kept']:5.3f} "
+              f"{f['delta_avg_after']:5.3f} {100 * f['erroneous_share_after']:5.1f} | oracle {o['erroneous_removed']:7.3f} "
+              f"{o['good_kept']:5.3f} {o['delta_avg_after']:5.3f} {100 * o['erroneous_share_after']:5.1f}")
+    real = real_clip(args.out)
+    print("Sports2D demo clip (640x360):", json.dumps(real, indent=1))
+    if args.json:
+        args.json.write_text(json.dumps({"synthetic": rows, "real": real}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
