@@ -35,11 +35,14 @@ class KeypointModel:
         regressor = anny.KeypointsRegressor.coco(model, labels=list(self.names))
         weights = regressor.regression_weights.to(torch.float32)  # (K, V) dense
         self.support = (weights.abs().sum(0) > 0).nonzero().squeeze(1)  # regressed vertices
-        V, J = model.template_vertices.shape[0], body.n_bones
-        skin = torch.zeros(V, J, dtype=torch.float32).scatter_add_(
-            1, model.vertex_bone_indices, model.vertex_bone_weights.to(torch.float32))
-        self._skin = skin[self.support]  # (Vs, J) sparse in fact: a few bones per vertex
-        self._support_weights = weights[:, self.support]  # (K, Vs)
+        # skinning of the support vertices as a list of (vertex, bone, weight) entries (a few bones each)
+        bone_idx = model.vertex_bone_indices[self.support]  # (Vs, slots)
+        bone_w = model.vertex_bone_weights[self.support].to(torch.float32)
+        used = bone_w != 0
+        self._entry_vertex = torch.arange(len(self.support)).unsqueeze(1).expand_as(bone_idx)[used]
+        self._entry_bone = bone_idx[used]
+        self._entry_weight = weights[:, self.support][:, self._entry_vertex] * bone_w[used][None]  # (K, M)
+        self._n_bones = body.n_bones
         self._regressor_weights = weights
         self._to_camera = torch.tensor(ANNY_TO_CAMERA, dtype=torch.float32)
 
@@ -66,8 +69,10 @@ class KeypointModel:
         rest = model.get_rest_model(blend)
         verts = rest["rest_vertices"][:, self.support]
         homogeneous = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)
-        weighted = self._support_weights[None, :, :, None] * homogeneous[:, None]  # (S, K, Vs, 4)
-        coeffs = torch.einsum("skvc,vj->skjc", weighted, self._skin)
+        # c[s, k, j] = sum over entries (v, j, w) of W[k, v] w [r_v; 1]
+        contrib = self._entry_weight[None, :, :, None] * homogeneous[:, self._entry_vertex][:, None]  # (S, K, M, 4)
+        coeffs = torch.zeros(S, self.n_keypoints, self._n_bones, 4, dtype=contrib.dtype)
+        coeffs = coeffs.index_add(2, self._entry_bone, contrib)
         return coeffs, rest["rest_bone_poses"]
 
     def keypoints(self, body_pose, coeffs, rest_bone_poses, global_orient=None, transl=None,

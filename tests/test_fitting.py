@@ -33,7 +33,7 @@ def test_fast_keypoints_equal_the_full_mesh_regressor(body, keypoint_model, rng)
     coeffs, rest = keypoint_model.shape_coefficients(torch.from_numpy(phen))
     fast = keypoint_model.keypoints(torch.from_numpy(pose), coeffs, rest, torch.from_numpy(orient),
                                     torch.from_numpy(transl)).numpy()
-    np.testing.assert_allclose(fast, reference, atol=1e-5)
+    np.testing.assert_allclose(fast, reference, atol=5e-5)  # metres; float32 sums in another order
 
 
 def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
