@@ -39,7 +39,7 @@ class DetectionConfig(BaseModel):
     min_presence_confidence: float = Field(0.3, ge=0, le=1)
     min_tracking_confidence: float = Field(0.3, ge=0, le=1)
     max_side: int = Field(640, ge=64, description="frames are downscaled to this longest side for detection")
-    crop_rerun: bool = Field(True, description="re-run the landmark model on predicted boxes of missed people")
+    tile_every: int = Field(4, ge=0, description="every n-th frame, also search square tiles for people (0: never)")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -123,13 +123,45 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     T, H, W, _ = frames.shape
     scale = min(1.0, config.max_side / max(H, W))
     per_frame = []
-    with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker:
+    tiles = _tile_windows(H, W) if config.tile_every else []
+    with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker, \
+            _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
         for t in range(T):
             frame = frames[t] if scale == 1.0 else cv2.resize(
                 frames[t], (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
             result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
-            per_frame.append(_people(result, np.array([W, H], np.float64), np.zeros(2)))
+            people = _people(result, np.array([W, H], np.float64), np.zeros(2))
+            if tiles and t % config.tile_every == 0:
+                people += _search_tiles(still, frames[t], tiles, people, config)
+            per_frame.append(people)
     return Detections.from_lists(per_frame)
+
+
+def _tile_windows(H: int, W: int) -> list[tuple[int, int, int]]:
+    """Square windows (left, top, side) covering the frame, overlapping, side = the short side."""
+    side = min(H, W)
+    n = int(np.ceil(max(H, W) / side)) + 1 if max(H, W) > side * 1.2 else 0
+    starts = np.linspace(0, max(H, W) - side, n).round().astype(int) if n else []
+    return [(int(s), 0, side) if W >= H else (0, int(s), side) for s in starts]
+
+
+def _search_tiles(still, frame, tiles, found, config: DetectionConfig) -> list:
+    """People found in tiles of one frame that overlap none already found (IoU < 0.4)."""
+    from .tracking import box_iou  # tracking imports this module
+
+    boxes = [keypoint_boxes(xy, c) for xy, c, _ in found]
+    extra = []
+    for left, top, side in tiles:
+        tile = frame[top:top + side, left:left + side]
+        if side > config.max_side:
+            tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
+        for xy, c, w in _people(still.detect(_mp_image(tile)), np.array([side, side], np.float64),
+                                np.array([left, top], np.float64)):
+            box = keypoint_boxes(xy, c)
+            if np.isfinite(box).all() and all(box_iou(box, b) < 0.4 for b in boxes):
+                boxes.append(box)
+                extra.append((xy, c, w))
+    return extra
 
 
 def keypoint_boxes(keypoints, confidence, min_confidence: float = 0.3) -> np.ndarray:

@@ -45,7 +45,13 @@ def test_people_are_found_with_plausible_landmarks(clip, detections):
     assert np.linalg.norm(hip) < 0.1  # world landmarks are hip-centred
     sh = world[BLAZEPOSE_NAMES.index("left_shoulder")] - world[BLAZEPOSE_NAMES.index("left_hip")]
     assert 0.3 < np.linalg.norm(sh) < 0.8  # metres
-    assert kp[BLAZEPOSE_NAMES.index("nose"), 1] < kp[BLAZEPOSE_NAMES.index("left_ankle"), 1]
+    upright = []  # everyone in this clip stands: nose above ankles in nearly every confident detection
+    for t in range(T):
+        for m in range(int(detections.count[t])):
+            if detections.confidence[t, m].mean() > 0.5:
+                k = detections.keypoints[t, m]
+                upright.append(k[BLAZEPOSE_NAMES.index("nose"), 1] < k[BLAZEPOSE_NAMES.index("left_ankle"), 1])
+    assert len(upright) > 10 and np.mean(upright) > 0.8
     assert np.isnan(detections.keypoints[detections.count == 0]).all()
 
 
