@@ -55,8 +55,8 @@ class FitConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    iterations: int = Field(150, ge=0, description="Adam steps of the joint fit of whole tracks")
-    start_iterations: int = Field(40, ge=0, description="Adam steps per orientation start (per frame)")
+    iterations: int = Field(120, ge=0, description="Adam steps of the joint fit of whole tracks")
+    start_iterations: int = Field(20, ge=0, description="Adam steps per orientation start (per frame)")
     learning_rate: float = Field(0.04, gt=0)
     huber_2d: float = Field(2.0, gt=0, description="Huber threshold, per cent of box height")
     huber_3d_cm: float = Field(4.0, gt=0)
@@ -66,6 +66,7 @@ class FitConfig(BaseModel):
     weight_smooth_transl: float = Field(2.0, ge=0, description="per cm^2 of second difference")
     weight_smooth_pose: float = Field(200.0, ge=0, description="per rad^2 of second difference")
     fit_shape: bool = True
+    shape_iterations: int = Field(50, ge=0, description="the shape is optimised in the first steps only, then frozen")
     min_keypoints: int = Field(6, ge=1, description="frames with fewer confident keypoints are flagged")
     min_confidence: float = Field(0.5, ge=0, le=1, description="confident keypoint threshold (counts, residuals)")
     max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")
@@ -222,15 +223,17 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     delta = torch.zeros(2 * B, 3, requires_grad=True)
     hip = t(np.concatenate([hip0, hip0])).clone().requires_grad_(True)
     opt = torch.optim.Adam([pose, delta, hip], lr=config.learning_rate)
-    for _ in range(config.start_iterations):
-        opt.zero_grad()
+    def start_loss():
         R = _exp(delta) @ R_start
         kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs0, rbp0, transl=transl_of(R, hip), global_rotation=R)
-        loss = data_loss(kp3, idx2) + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum((1, 2))
-        loss.sum().backward()
+        return data_loss(kp3, idx2) + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum((1, 2))
+
+    for _ in range(config.start_iterations):
+        opt.zero_grad()
+        start_loss().sum().backward()
         opt.step()
     with torch.no_grad():
-        loss = loss.detach().reshape(2, B)
+        loss = start_loss().reshape(2, B)
         pick = (loss[1] < loss[0]).numpy()
         sel = np.where(pick, np.arange(B) + B, np.arange(B))
         R_init = (_exp(delta) @ R_start)[sel].detach()
@@ -247,10 +250,14 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     triples = _consecutive_triples(rp, rt)
     track_t = torch.as_tensor(track)
     all_rows = np.arange(B)
-    for _ in range(config.iterations):
+    for it in range(config.iterations):
         opt.zero_grad()
-        phen = torch.sigmoid(shape_logit)
-        coeffs, rbp = model.shape_coefficients(phen)
+        if it <= config.shape_iterations or not config.fit_shape:
+            phen = torch.sigmoid(shape_logit)
+            coeffs, rbp = model.shape_coefficients(phen)
+            if it == config.shape_iterations:  # shape frozen from here on: no more rest-model gradients
+                shape_logit.requires_grad_(False)
+                phen, coeffs, rbp = phen.detach(), coeffs.detach(), rbp.detach()
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
