@@ -126,11 +126,45 @@ def real_clip(out: Path):
             "overlay": s["outputs"]["mesh_overlay"], "tracks_overlay": s["outputs"]["overlay"]}
 
 
+def speed(body, repeats: int):
+    """Medians over repeats: detection frames/s on the real clip at 640x360 (with and without tile
+    search) and fitting person-frames/s on exact keypoints of a 2-person, 120-frame scene."""
+    from anthrotap.detection import DetectionConfig
+    from anthrotap.fitting import FitConfig
+    from anthrotap.landmarks import FIT_NAMES
+    from anthrotap.video import read_frames
+
+    frames, fps = read_frames(ROOT / "data" / "samples" / "sports2d_demo.mp4", DecodeConfig(max_side=640, max_frames=120))
+    out = {}
+    for label, cfg in (("detection_fps_tiles_every_4", DetectionConfig()), ("detection_fps_no_tiles", DetectionConfig(tile_every=0))):
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            detect_people(frames, fps, cfg)
+            runs.append(len(frames) / (time.perf_counter() - t0))
+        out[label] = float(np.median(runs))
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=120, seed=2), body)
+    km = KeypointModel(body)
+    k3 = np.stack([km.from_vertices(scene.vertices[p]) for p in range(2)])
+    k2, _ = project(k3, scene.intrinsics)
+    hips = [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]
+    world = k3 - k3[:, :, hips].mean(2, keepdims=True)
+    ones = np.ones((2, 120), bool)
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body, FitConfig())
+        runs.append(240 / (time.perf_counter() - t0))
+    out["fit_person_frames_per_s"] = float(np.median(runs))
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     body = load_body_model()
     ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))
@@ -146,8 +180,11 @@ def main():
               f"{o['good_kept']:5.3f} {o['delta_avg_after']:5.3f} {100 * o['erroneous_share_after']:5.1f}")
     real = real_clip(args.out)
     print("Sports2D demo clip (640x360):", json.dumps(real, indent=1))
+    rates = speed(body, args.repeats)
+    print(f"speed (medians of {args.repeats}; targets: detection >= 15 frames/s, fitting >= 10 person-frames/s):",
+          json.dumps(rates, indent=1))
     if args.json:
-        args.json.write_text(json.dumps({"synthetic": rows, "real": real}, indent=1))
+        args.json.write_text(json.dumps({"synthetic": rows, "real": real, "speed": rates}, indent=1))
 
 
 if __name__ == "__main__":
