@@ -29,6 +29,7 @@ def demo(
     people: int = typer.Option(2, min=1, max=4, help="people in the scene"),
     frames: int = typer.Option(48, min=2, help="frames to render"),
     seed: int = typer.Option(0, help="scene seed"),
+    backend: str = typer.Option("oracle", help="mesh recovery: oracle (true meshes + HMR-like errors) or fit"),
 ) -> None:
     """Render a small synthetic scene, annotate it and write the .npy, TAP-Vid pickle and overlay."""
     from .demo import DemoConfig, run_synthetic_demo
@@ -36,7 +37,7 @@ def demo(
 
     base = DemoConfig()
     scene = SceneConfig(**{**base.scene.model_dump(), "n_people": people, "n_frames": frames, "seed": seed})
-    summary = run_synthetic_demo(out, base.model_copy(update={"scene": scene}))
+    summary = run_synthetic_demo(out, DemoConfig(**{**base.model_dump(), "scene": scene, "backend": backend}))
     q = summary["label_quality"]
     typer.echo(f"annotated {summary['frames']} frames, {summary['people']} people: "
                f"{summary['tracks_kept']}/{summary['tracks']} tracks kept, "

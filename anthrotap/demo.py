@@ -1,14 +1,18 @@
 """The bundled default job: render a small synthetic scene and annotate it end to end.
 
 Until the Prefect deployment exists this is the main job of the README: it exercises every
-stage (oracle mesh recovery with HMR-like errors, projection, ray casting, DIS flow, filtering,
-metrics, export) and scores the labels against the scene's exact ground truth.
+stage (mesh recovery, projection, ray casting, DIS flow, filtering, metrics, export) and scores
+the labels against the scene's exact ground truth. Mesh recovery is the oracle (true meshes with
+HMR-like errors) by default, or the real default backend (``backend="fit"``: the scene is then
+rendered in the detector-friendly ``person`` style and people are detected and fitted).
 """
 
 import json
 import logging
 import time
 from pathlib import Path
+
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -17,8 +21,9 @@ from .export import ExportConfig, export_video_labels
 from .filtering import FilterParams
 from .flow import FlowConfig, compute_flows
 from .pipeline import TrackConfig, VisibilityConfig, annotate_meshes, sample_track_vertices
-from .synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene
-from .synth.evaluate import ground_truth_tracks, label_quality
+from .mesh_recovery import MeshRecoveryConfig, recover_meshes
+from .synth import OracleConfig, SceneConfig, generate_scene, render_scene
+from .synth.evaluate import align_people, ground_truth_tracks, label_quality
 
 __all__ = ["DemoConfig", "run_synthetic_demo"]
 
@@ -31,6 +36,7 @@ class DemoConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     scene: SceneConfig = SceneConfig(n_people=2, n_frames=48, width=480, height=270, n_occluders=1, seed=0)
+    backend: Literal["oracle", "fit"] = "oracle"
     oracle: OracleConfig = OracleConfig()
     tracks: TrackConfig = TrackConfig(vertices_per_person=300)
     visibility: VisibilityConfig = VisibilityConfig()
@@ -55,11 +61,15 @@ def run_synthetic_demo(out_dir, config: DemoConfig | None = None, name: str = "s
 
     body = timed("body_model", load_body_model)
     scene = timed("scene", generate_scene, config.scene, body)
-    frames = timed("render", render_scene, scene, body.rest_vertices)
-    meshes = timed("mesh_recovery_oracle", oracle_meshes, scene, body, config.oracle)
+    frames = timed("render", render_scene, scene, body.rest_vertices,
+                   style="texture" if config.backend == "oracle" else "person")
+    recovery = MeshRecoveryConfig(backend=config.backend, oracle=config.oracle)
+    meshes = timed(f"mesh_recovery_{config.backend}", recover_meshes, frames, config.scene.fps, recovery,
+                   intrinsics=scene.intrinsics, body=body, scene=scene)
+    vertices, tracked, _ = align_people(meshes.vertices, meshes.tracked, scene)
     ids = sample_track_vertices(body.rest_vertices, config.tracks)
     flows = timed("flow", compute_flows, frames, config.flow)
-    annotation = timed("projection_visibility_filtering", annotate_meshes, meshes.vertices, meshes.tracked,
+    annotation = timed("projection_visibility_filtering", annotate_meshes, vertices, tracked,
                        scene.faces, scene.intrinsics, ids, flows=flows, visibility=config.visibility,
                        filtering=config.filtering)
     size_hw = (config.scene.height, config.scene.width)

@@ -6,7 +6,8 @@ Backends (``MeshRecoveryConfig.backend``):
   (:mod:`.recall`), then Anny fitted to each track (:mod:`.fitting`).
 - ``"precomputed"``: results of an HMR method in the schema of :mod:`.hmr_import` (SMPL needs
   ``smpl_model_path``; Anny parameters need nothing more).
-- The synthetic oracle (:func:`anthrotap.synth.oracle_meshes`) serves benchmarks.
+- ``"oracle"``: the true meshes of a synthetic scene with HMR-like corruption
+  (:func:`anthrotap.synth.oracle_meshes`), for benchmarks; pass the scene to :func:`recover_meshes`.
 """
 
 from dataclasses import dataclass, field
@@ -24,9 +25,11 @@ from .fitting import BodyFit, FitConfig, fit_people
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
 from .recall import RecallConfig, recover_missed
+from .synth.oracle import OracleConfig
 from .tracking import PersonTracks, TrackingConfig, track_people
 
-__all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr"]
+__all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr",
+           "meshes_from_oracle"]
 
 
 class MeshRecoveryConfig(BaseModel):
@@ -34,7 +37,7 @@ class MeshRecoveryConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    backend: Literal["fit", "precomputed"] = "fit"
+    backend: Literal["fit", "precomputed", "oracle"] = "fit"
     detection: DetectionConfig = DetectionConfig()
     tracking: TrackingConfig = TrackingConfig()
     recall: RecallConfig = RecallConfig()
@@ -42,6 +45,7 @@ class MeshRecoveryConfig(BaseModel):
     bridge_gaps: bool = Field(True, description="frames inside bridged gaps get the smoothed mesh and count as tracked")
     precomputed_path: Path | None = Field(None, description="schema .npz for the precomputed backend")
     smpl_model_path: Path | None = Field(None, description="converted SMPL .npz (precomputed SMPL results)")
+    oracle: OracleConfig = Field(OracleConfig(), description="corruption of the oracle backend (synthetic scenes)")
 
 
 @dataclass
@@ -139,8 +143,21 @@ def meshes_from_hmr(results: HmrResults, n_frames: int, frame_size_hw, smpl_mode
                         {"person_ids": ids.tolist()})
 
 
+def meshes_from_oracle(scene, body: BodyModel, oracle_config: OracleConfig | None = None) -> MeshSequence:
+    """The oracle source of a synthetic scene as a :class:`MeshSequence`."""
+    from .synth.oracle import oracle_meshes
+
+    oracle = oracle_meshes(scene, body, oracle_config)
+    verts = np.where(oracle.tracked[:, :, None, None], oracle.vertices, np.nan).astype(np.float32)
+    params = {"body_pose": scene.body_pose, "shape": scene.phenotype, "global_orient": scene.global_orient,
+              "transl": scene.transl}
+    return MeshSequence(verts, oracle.tracked.copy(), scene.faces, scene.intrinsics, "anny", params,
+                        oracle.tracked.copy(), np.zeros_like(oracle.tracked), np.full(oracle.tracked.shape, np.nan, np.float32),
+                        {"burst_frames": int(oracle.burst.sum())})
+
+
 def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None, intrinsics: Intrinsics | None = None,
-                   body: BodyModel | None = None, detections: Detections | None = None) -> MeshSequence:
+                   body: BodyModel | None = None, detections: Detections | None = None, scene=None) -> MeshSequence:
     """Run the configured backend on decoded frames.
 
     Parameters
@@ -149,10 +166,15 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     fps : frame rate
     intrinsics : camera of ``frames``; default :meth:`Intrinsics.default` (unknown camera)
     detections : reuse detections computed before (fit backend)
+    scene : the synthetic scene (oracle backend)
     """
     config = config or MeshRecoveryConfig()
     frames = np.asarray(frames)
     T, H, W = frames.shape[:3]
+    if config.backend == "oracle":
+        if scene is None:
+            raise InputError("mesh recovery: backend 'oracle' works on synthetic scenes only (pass scene=)")
+        return meshes_from_oracle(scene, body or load_body_model(), config.oracle)
     if config.backend == "precomputed":
         if config.precomputed_path is None:
             raise InputError("mesh recovery: backend 'precomputed' needs precomputed_path")

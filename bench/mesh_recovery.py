@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from anthrotap.annotate import AnnotateConfig, annotate_video
 from anthrotap.body import load_body_model
@@ -30,34 +29,13 @@ from anthrotap.mesh_recovery import MeshRecoveryConfig, meshes_from_fit
 from anthrotap.pipeline import TrackConfig, annotate_meshes, sample_track_vertices
 from anthrotap.recall import recover_missed
 from anthrotap.synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene
-from anthrotap.synth.evaluate import ground_truth_tracks, label_quality
+from anthrotap.synth.evaluate import align_people, ground_truth_tracks, label_quality
 from anthrotap.tracking import track_people
 from anthrotap.video import DecodeConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = {"1p": dict(n_people=1, seed=2), "2p": dict(n_people=2, seed=7, depth_range_m=(4.0, 6.0)),
           "2p occluder": dict(n_people=2, seed=8, n_occluders=1)}
-
-
-def align_to_truth(meshes, scene):
-    """Reorder recovered people to the scene's people (Hungarian on mean 2D vertex distance)."""
-    Pg, T = scene.vertices.shape[:2]
-    pick = np.arange(0, scene.vertices.shape[2], 50)
-    gt, _ = project(scene.vertices[:, :, pick], scene.intrinsics)
-    est, _ = project(meshes.vertices[:, :, pick], scene.intrinsics)
-    cost = np.full((max(meshes.n_people, 1), Pg), 1e9)
-    for p in range(meshes.n_people):
-        for g in range(Pg):
-            both = meshes.tracked[p]
-            if both.any():
-                cost[p, g] = np.nanmean(np.linalg.norm(est[p, both] - gt[g, both], axis=-1))
-    verts = np.full(scene.vertices.shape, np.nan, np.float32)
-    tracked = np.zeros((Pg, T), bool)
-    rows, cols = linear_sum_assignment(cost)
-    for r, c in zip(rows, cols):
-        if r < meshes.n_people and cost[r, c] < 1e8:
-            verts[c], tracked[c] = meshes.vertices[r], meshes.tracked[r]
-    return verts, tracked, rows, cols
 
 
 def synthetic(body, name, scene_kw, frames, ids):
@@ -74,13 +52,11 @@ def synthetic(body, name, scene_kw, frames, ids):
                      tracks.observed, tracks.span, scene.intrinsics, body)
     t_fit = time.perf_counter() - t0
     meshes = meshes_from_fit(tracks, fit, scene.intrinsics, body)
-    verts, tracked, rows, cols = align_to_truth(meshes, scene)
+    verts, tracked, matches = align_people(meshes.vertices, meshes.tracked, scene)
     km = KeypointModel(body)
     scale = 256.0 / max(scene.config.width, scene.config.height)
     kp_err, v_err = [], []
-    for r, c in zip(rows, cols):
-        if r >= meshes.n_people:
-            continue
+    for r, c in matches:
         gt_kp, _ = project(km.from_vertices(scene.vertices[c]), scene.intrinsics)
         obs = tracks.observed[r]
         conf = tracks.confidence[r][:, sel] > 0.5

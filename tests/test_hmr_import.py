@@ -10,7 +10,7 @@ from anthrotap.errors import InputError
 from anthrotap.hmr_import import (HMR_FORMAT, convert_phalp, convert_tokenhmr, load_hmr_npz, read_pickle,
                                   rotmat_to_rotvec, save_hmr_npz)
 from anthrotap.mesh_recovery import MeshRecoveryConfig, meshes_from_hmr, recover_meshes
-from anthrotap.synth import SceneConfig, generate_scene
+from anthrotap.synth import OracleConfig, SceneConfig, generate_scene
 
 SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
 
@@ -159,3 +159,16 @@ def test_tokenhmr_camera_puts_the_root_at_the_crop_position():
     assert f * X / Z + schema["intrinsics"][2] + 0.5 == pytest.approx(cx + tx * s * b / 2, abs=1e-3)
     assert f * Y / Z + schema["intrinsics"][3] + 0.5 == pytest.approx(cy + ty * s * b / 2, abs=1e-3)
     np.testing.assert_allclose(rotmat_to_rotvec(_rotmat([0.3, 0, 0])), [0.3, 0, 0], atol=1e-6)
+
+
+def test_backends_are_selected_by_config(body, scene):
+    frames = np.zeros((6, 180, 320, 3), np.uint8)
+    exact = recover_meshes(frames, 30.0, MeshRecoveryConfig(backend="oracle", oracle=OracleConfig.exact()),
+                           body=body, scene=scene)
+    np.testing.assert_allclose(exact.vertices, scene.vertices, atol=1e-5)
+    with pytest.raises(InputError, match="synthetic scenes only"):
+        recover_meshes(frames, 30.0, MeshRecoveryConfig(backend="oracle"), body=body)
+    with pytest.raises(InputError, match="needs precomputed_path"):
+        recover_meshes(frames, 30.0, MeshRecoveryConfig(backend="precomputed"), body=body)
+    with pytest.raises(ValueError, match="backend"):
+        MeshRecoveryConfig(backend="tokenhmr")

@@ -6,11 +6,12 @@ Used by ``bench/label_quality.py`` and the end-to-end tests. Tracks are indexed 
 
 import numpy as np
 
+from ..camera import project
 from ..metrics import position_accuracy, trajectory_complexity, trajectory_diversity
 from ..pipeline import Annotation, project_tracks
 from .scene import SyntheticScene, ground_truth_visibility
 
-__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "ERROR_PX_256"]
+__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "align_people", "ERROR_PX_256"]
 
 #: A label is wrong when it is further than this from the truth at the 256-px scale.
 ERROR_PX_256 = 4.0
@@ -89,3 +90,40 @@ def label_quality(annotation: Annotation, truth: GroundTruth, size_hw) -> dict:
         "erroneous_transitions": int(bad.sum()),
         "good_transitions": int(good.sum()),
     }
+
+
+def align_people(vertices, tracked, scene: SyntheticScene, stride: int = 50):
+    """Put recovered people in the scene's person order (Hungarian on mean 2D vertex distance).
+
+    Parameters
+    ----------
+    vertices : (P, T, V, 3) recovered camera-frame vertices (NaN where not tracked)
+    tracked : (P, T) bool
+    scene : the scene with Pg people
+
+    Returns
+    -------
+    vertices : (Pg, T, V, 3) float32, NaN for scene people nobody was matched to
+    tracked : (Pg, T) bool
+    matches : list of (recovered p, scene g)
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    Pg, T = scene.vertices.shape[:2]
+    P = vertices.shape[0]
+    pick = np.arange(0, scene.vertices.shape[2], stride)
+    truth, _ = project(scene.vertices[:, :, pick], scene.intrinsics)
+    est, _ = project(vertices[:, :, pick], scene.intrinsics)
+    cost = np.full((max(P, 1), Pg), 1e9)
+    for p in range(P):
+        if tracked[p].any():
+            for g in range(Pg):
+                cost[p, g] = np.nanmean(np.linalg.norm(est[p, tracked[p]] - truth[g, tracked[p]], axis=-1))
+    out_v = np.full(scene.vertices.shape, np.nan, np.float32)
+    out_t = np.zeros((Pg, T), bool)
+    matches = []
+    for p, g in zip(*linear_sum_assignment(cost)):
+        if p < P and cost[p, g] < 1e8:
+            out_v[g], out_t[g] = vertices[p], tracked[p]
+            matches.append((int(p), int(g)))
+    return out_v, out_t, matches
