@@ -11,7 +11,9 @@ PYTHON=${PYTHON:-python3}
 # mediapipe without its declared deps (they would pull GUI OpenCV and jax); these are its real needs.
 .venv/bin/python -c "import mediapipe" 2>/dev/null || {
   .venv/bin/pip install --quiet --no-deps mediapipe==0.10.14
-  .venv/bin/pip install --quiet absl-py attrs flatbuffers "protobuf<5" matplotlib
+  # pip then reports jax/opencv-contrib/sounddevice as missing: the pose tasks do not use them
+  .venv/bin/pip install --quiet absl-py attrs flatbuffers "protobuf<5" matplotlib 2>&1 \
+    | { grep -v "dependency resolver\|dependency conflicts\|mediapipe 0.10.14 requires" || true; }
 }
 .venv/bin/pip install --quiet --no-deps -e .
 # Off-screen rendering (synthetic scenes) needs Mesa's EGL; install it only where it is missing.
