@@ -29,7 +29,7 @@ from .synth.oracle import OracleConfig
 from .tracking import PersonTracks, TrackingConfig, track_people
 
 __all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr",
-           "meshes_from_oracle"]
+           "meshes_from_oracle", "mesh_arrays", "meshes_from_arrays"]
 
 
 class MeshRecoveryConfig(BaseModel):
@@ -190,3 +190,37 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     stats = {"detected_per_frame": det.count.tolist(), "recall": recall_stats,
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum())}
     return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
+
+
+def mesh_arrays(meshes: MeshSequence) -> tuple[dict, dict]:
+    """A MeshSequence as (arrays, attrs) for storage, without the vertices (recomputed by
+    :func:`meshes_from_arrays`: a body-model forward pass is far cheaper than storing them)."""
+    arrays = {f"param_{k}": np.asarray(v) for k, v in meshes.params.items()}
+    arrays.update(tracked=meshes.tracked, observed=meshes.observed, flagged=meshes.flagged,
+                  residual_px=meshes.residual_px)
+    attrs = {"body_model": meshes.body_model, "intrinsics": meshes.intrinsics.model_dump(), "stats": meshes.stats}
+    return arrays, attrs
+
+
+def meshes_from_arrays(arrays: dict, attrs: dict, body: BodyModel | None = None, smpl_model_path=None) -> MeshSequence:
+    """Inverse of :func:`mesh_arrays` (vertices posed again from the stored parameters)."""
+    params = {k[len("param_"):]: v for k, v in arrays.items() if k.startswith("param_")}
+    tracked = np.asarray(arrays["tracked"], bool)
+    P, T = tracked.shape
+    if attrs["body_model"] == "smpl":
+        from .smpl_model import load_smpl_model
+
+        if smpl_model_path is None:
+            raise InputError("stored SMPL meshes need smpl_model_path to be posed again")
+        model = load_smpl_model(str(smpl_model_path))
+    else:
+        model = body or load_body_model()
+    verts = np.full((P, T, model.n_vertices, 3), np.nan, np.float32)
+    for p in range(P):
+        ts = np.flatnonzero(tracked[p])
+        if len(ts):
+            verts[p, ts] = model.posed_vertices(params["body_pose"][p, ts], params["shape"][p:p + 1],
+                                                params["global_orient"][p, ts], params["transl"][p, ts])
+    return MeshSequence(verts, tracked, model.faces, Intrinsics(**attrs["intrinsics"]), attrs["body_model"], params,
+                        np.asarray(arrays["observed"], bool), np.asarray(arrays["flagged"], bool),
+                        np.asarray(arrays["residual_px"], np.float32), dict(attrs.get("stats", {})))

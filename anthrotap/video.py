@@ -78,16 +78,24 @@ def _hash_file(digest, path: Path) -> None:
 
 
 def content_hash(path) -> str:
-    """SHA-256 hex digest of a video file or frame folder (streamed, constant memory)."""
-    path = Path(path)
-    _check_exists(path)
-    digest = hashlib.sha256()
-    if path.is_dir():
-        for frame in list_frame_files(path):
-            digest.update(frame.name.encode() + b"\0")
-            _hash_file(digest, frame)
+    """SHA-256 hex digest of a video file, a frame folder, or a list of frame files (streamed,
+    constant memory). Frames hash with their file names, in natural order."""
+    if isinstance(path, (list, tuple)):
+        files = [Path(f) for f in path]
+        if not files:
+            raise VideoError("<frame list>", "holds no frames")
     else:
+        path = Path(path)
+        _check_exists(path)
+        files = list_frame_files(path) if path.is_dir() else None
+    digest = hashlib.sha256()
+    if files is None:
         _hash_file(digest, path)
+        return digest.hexdigest()
+    for frame in files:
+        _check_exists(frame)
+        digest.update(frame.name.encode() + b"\0")
+        _hash_file(digest, frame)
     return digest.hexdigest()
 
 
@@ -158,8 +166,8 @@ def read_frames(path, config: DecodeConfig | None = None) -> tuple[np.ndarray, f
 
     Parameters
     ----------
-    path : str or Path
-        Video file or frame folder.
+    path : str or Path, or a list of frame files
+        Video file, frame folder, or the frames of one clip (e.g. a Let's Dance group).
     config : DecodeConfig, optional
 
     Returns
@@ -174,13 +182,22 @@ def read_frames(path, config: DecodeConfig | None = None) -> tuple[np.ndarray, f
         with frames of different sizes.
     """
     config = config or DecodeConfig()
-    path = Path(path)
-    _check_exists(path)
     frames: list[np.ndarray] = []
     limit = config.max_frames or np.inf
-    if path.is_dir():
+    files = None
+    if isinstance(path, (list, tuple)):
+        files = [Path(f) for f in path]
+        if not files:
+            raise VideoError("<frame list>", "holds no frames")
+    else:
+        path = Path(path)
+        _check_exists(path)
+        if path.is_dir():
+            files = list_frame_files(path)
+    if files is not None:
         fps = config.folder_fps
-        for file in list_frame_files(path):
+        for file in files:
+            _check_exists(file)
             if len(frames) >= limit:
                 break
             image = _read_image(file)

@@ -1,0 +1,1 @@
+"""Prefect flows: ``annotate`` (a dataset run) and its per-video subflow."""

@@ -1,0 +1,120 @@
+"""Flow ``annotate``: annotate many videos, one subflow each; one failing video is reported and
+the others complete. Stage results come from / go to the Zarr cache, so a re-run resumes and a
+change of filter settings recomputes only filtering and what follows.
+
+No ``from __future__ import annotations`` here: Prefect reads the pydantic parameter types.
+"""
+
+import time
+from pathlib import Path
+
+from prefect import flow, get_run_logger
+from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.task_runners import ThreadPoolTaskRunner
+from pydantic import BaseModel, ConfigDict, Field
+
+from anthrotap.annotate import AnnotateConfig
+from anthrotap.sources import VideoSource, discover_inputs, discover_letsdance
+from storage import StageCache
+from tasks.stages import decode, export, filtering, mesh_recovery, metrics, optical_flow, projection, visibility
+
+from .report import dataset_summary, video_report, video_row, write_dataset_summary
+
+__all__ = ["AnnotateParameters", "annotate", "annotate_one"]
+
+STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export")
+
+
+class AnnotateParameters(BaseModel):
+    """Parameters of a dataset run."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    inputs: list[str] = Field(default_factory=list, description="video files or frame folders")
+    letsdance_root: str | None = Field(None, description="a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)")
+    output_root: str = "outputs/letsdance"
+    cache_root: str = ".cache/stages"
+    config: AnnotateConfig = AnnotateConfig()
+    concurrency: int = Field(2, ge=1, le=16, description="stage tasks of one video run in parallel up to this")
+    force: list[str] = Field(default_factory=list, description=f"stages to recompute even if cached: {STAGES}")
+    max_videos: int | None = Field(None, ge=1, description="only the first videos (sorted by name)")
+
+
+def _sources(params: AnnotateParameters) -> tuple[list[VideoSource], list[str]]:
+    sources, skipped = discover_inputs(params.inputs), []
+    if params.letsdance_root:
+        found, skipped = discover_letsdance(params.letsdance_root)
+        sources += found
+    return (sources[: params.max_videos] if params.max_videos else sources), skipped
+
+
+@flow(name="annotate-video", flow_run_name="{source.name}", task_runner=ThreadPoolTaskRunner(max_workers=2))
+def annotate_one(source: VideoSource, params: AnnotateParameters) -> dict:
+    """All stages of one video; returns its summary row (stage timings and cache hits included)."""
+    root, cfg, force = params.cache_root, params.config, set(params.force)
+    d = decode(root, source, cfg.decode, "decode" in force)
+    flows = optical_flow.submit(root, d, cfg, "flow" in force)  # runs beside mesh recovery
+    m = mesh_recovery(root, d, cfg, "mesh_recovery" in force)
+    p = projection(root, m, cfg, "projection" in force)
+    v = visibility(root, m, p, cfg, "visibility" in force)
+    fl = flows.result()
+    f = filtering(root, p, v, fl, cfg, "filtering" in force)
+    mt = metrics(root, d, m, p, f, "metrics" in force)
+    e = export(root, source, params.output_root, d, m, p, f, mt, cfg, "export" in force)
+    refs = {r.stage: r for r in (d, m, p, v, fl, f, mt, e)}
+    cache = StageCache(root)
+    summary = {"name": source.name, **cache.open("metrics", mt.key).attrs,
+               "outputs": cache.open("export", e.key).attrs["outputs"],
+               "seconds": {s: round(r.seconds, 3) for s, r in refs.items()},
+               "cache_hit": {s: r.hit for s, r in refs.items()}}
+    video_report(summary)
+    return summary
+
+
+@flow(name="annotate", log_prints=True)
+def annotate(params: AnnotateParameters = AnnotateParameters()) -> dict:
+    """Annotate every input video; returns the dataset summary (also written to the output root)."""
+    log = get_run_logger()
+    StageCache(params.cache_root).clean_staging(older_than_s=3600)  # writers of a crashed run
+    sources, skipped = _sources(params)
+    if skipped:
+        log.warning("skipped %d files that are not Let's Dance frames, e.g. %s", len(skipped), skipped[:3])
+    log.info("annotating %d videos", len(sources))
+    progress = create_progress_artifact(progress=0.0, description=f"videos done of {len(sources)}")
+    rows, failures = [], []
+    start = time.perf_counter()
+    for i, source in enumerate(sources):
+        state = annotate_one(source, params, return_state=True)
+        if state.is_completed():
+            rows.append(state.result())
+        else:
+            try:
+                state.result()
+            except Exception as exc:  # the failing video is reported; the others go on
+                failures.append({"name": source.name, "error": f"{type(exc).__name__}: {exc}"})
+                log.error("video %s failed: %s", source.name, exc)
+        update_progress_artifact(progress, progress=100.0 * (i + 1) / max(len(sources), 1))
+    summary = dataset_summary(rows, failures, skipped, time.perf_counter() - start)
+    summary["summary_file"] = str(write_dataset_summary(Path(params.output_root), summary))
+    if rows:
+        create_table_artifact(key="annotate-videos", table=[video_row(r) for r in rows],
+                              description="one row per video: frames, people, tracks, kept share, complexity, "
+                                          "diversity, seconds per stage, cache hits")
+    create_markdown_artifact(key="annotate-summary", markdown=summary_markdown(summary, params),
+                             description="dataset summary")
+    return summary
+
+
+def summary_markdown(summary: dict, params: AnnotateParameters) -> str:
+    lines = [f"# AnthroTAP run: {summary['videos_done']} videos done, {len(summary['failed'])} failed",
+             f"- complexity {summary['complexity']:.4f}, diversity {summary['diversity']:.4f}",
+             f"- tracks kept {summary['tracks_kept']} of {summary['tracks']}",
+             f"- outputs: `{Path(params.output_root).resolve()}` (summary `{summary.get('summary_file', '')}`)",
+             f"- cache: `{Path(params.cache_root).resolve()}`, stage hits {summary['cache_hits']} of {summary['stage_runs']}"]
+    for f in summary["failed"]:
+        lines.append(f"- **failed** `{f['name']}`: {f['error']}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    annotate()

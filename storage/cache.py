@@ -1,0 +1,242 @@
+"""Content-addressed, crash-safe cache of stage results in Zarr v3.
+
+Key: SHA-256 of the canonical JSON of (stage name, stage version, stage config, input keys);
+the root input key is the content hash of the source video, so the same inputs give the same
+key on any machine. An entry is a Zarr group ``<root>/entries/<stage>/<key>.zarr`` holding
+arrays and JSON attributes.
+
+Commit protocol (a reader never sees a partial entry): write the group under
+``<root>/staging/<stage>-<key>-<uuid>.zarr``, compute a SHA-256 per array, write the ``complete``
+marker with the checksums, then rename the directory into place (atomic within one file
+system). If the destination already exists (another writer of the same key won), the staging
+copy is discarded: equal keys mean equal contents. Stale staging directories left by a crash are
+removed at start (:meth:`StageCache.clean_staging`). Floats use NaN as the fill value, so a
+chunk missing after a crash reads as NaN and fails verification instead of passing as zeros.
+
+Chunking: arrays whose first axis is time are chunked per frame (or a few frames), everything
+else in one chunk; Blosc zstd with byte shuffle (flow fields dominate the bytes; they are stored
+as float16 by the flow task).
+
+The root is a local directory. Object stores (fsspec URLs) would replace the rename by
+"write the marker last" and are left for the scale-out issue.
+"""
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+__all__ = ["stage_key", "StageCache", "CacheEntry", "CorruptEntry", "canonical_json"]
+
+_MARKER = "anthrotap_complete"
+_COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+
+
+class CorruptEntry(Exception):
+    """A committed entry failed verification (missing marker, checksum mismatch, unreadable)."""
+
+
+def canonical_json(value) -> str:
+    """Canonical JSON: sorted keys, no spaces; pydantic models by their JSON dump."""
+    if hasattr(value, "model_dump"):
+        value = value.model_dump(mode="json")
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def stage_key(stage: str, version: str | int, config, inputs: dict[str, str] | list[str]) -> str:
+    """Hex SHA-256 of the stage name, version, canonical config JSON and input keys."""
+    payload = canonical_json({"stage": stage, "version": str(version), "config": config, "inputs": inputs})
+    return hashlib.sha256(payload.encode()).hexdigest()
+
+
+def _checksum(array: np.ndarray) -> str:
+    a = np.ascontiguousarray(array)
+    h = hashlib.sha256(str(a.dtype).encode() + str(a.shape).encode())
+    h.update(a.view(np.uint8).reshape(-1) if a.size else b"")
+    return h.hexdigest()
+
+
+def _chunks(shape: tuple, dtype: np.dtype, target_bytes: int = 4 << 20) -> tuple:
+    """Per-frame chunks along axis 0 when a frame's slice is large, else one chunk."""
+    if not shape:
+        return ()
+    item = np.dtype(dtype).itemsize
+    total = int(np.prod(shape)) * item
+    if total <= target_bytes or len(shape) < 2:
+        return tuple(max(1, s) for s in shape)
+    per_row = total // max(shape[0], 1)
+    rows = max(1, target_bytes // max(per_row, 1))
+    return (min(rows, shape[0]),) + tuple(max(1, s) for s in shape[1:])
+
+
+@dataclass
+class CacheEntry:
+    """A committed entry, opened read-only."""
+
+    stage: str
+    key: str
+    path: Path
+    group: zarr.Group
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self.group.attrs.get("data", {}))
+
+    def array(self, name: str) -> np.ndarray:
+        return self.group[name][...]
+
+    def arrays(self) -> dict:
+        return {name: self.group[name][...] for name in self.group.array_keys()}
+
+
+class StageCache:
+    """The cache under one root directory."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+        self.entries_dir = self.root / "entries"
+        self.staging_dir = self.root / "staging"
+        self.entries_dir.mkdir(parents=True, exist_ok=True)
+        self.staging_dir.mkdir(parents=True, exist_ok=True)
+
+    def path(self, stage: str, key: str) -> Path:
+        return self.entries_dir / stage / f"{key}.zarr"
+
+    def clean_staging(self, older_than_s: float = 0.0) -> int:
+        """Remove staging directories (left by crashed writers) older than ``older_than_s``."""
+        removed = 0
+        now = time.time()
+        for item in self.staging_dir.iterdir():
+            if now - item.stat().st_mtime >= older_than_s:
+                shutil.rmtree(item, ignore_errors=True)
+                removed += 1
+        return removed
+
+    def exists(self, stage: str, key: str) -> bool:
+        """A committed entry with its marker is present (not verified: see :meth:`verify`)."""
+        path = self.path(stage, key)
+        if not path.is_dir():
+            return False
+        try:
+            return bool(zarr.open_group(str(path), mode="r").attrs.get(_MARKER))
+        except Exception:
+            return False
+
+    def open(self, stage: str, key: str, verify: bool = False) -> CacheEntry:
+        """Open a committed entry; raises KeyError if absent, CorruptEntry if broken."""
+        path = self.path(stage, key)
+        if not path.is_dir():
+            raise KeyError(f"{stage}/{key}")
+        try:
+            group = zarr.open_group(str(path), mode="r")
+            marker = group.attrs.get(_MARKER)
+        except Exception as exc:
+            raise CorruptEntry(f"{path}: unreadable ({exc})") from exc
+        if not marker:
+            raise CorruptEntry(f"{path}: no completion marker")
+        entry = CacheEntry(stage, key, path, group)
+        if verify:
+            self._verify(entry, marker)
+        return entry
+
+    def _verify(self, entry: CacheEntry, marker: dict) -> None:
+        sums = marker.get("checksums", {})
+        names = set(entry.group.array_keys())
+        if names != set(sums):
+            raise CorruptEntry(f"{entry.path}: arrays {sorted(names)} differ from the recorded {sorted(sums)}")
+        for name, expected in sums.items():
+            try:
+                got = _checksum(entry.group[name][...])
+            except Exception as exc:
+                raise CorruptEntry(f"{entry.path}: array {name!r} unreadable ({exc})") from exc
+            if got != expected:
+                raise CorruptEntry(f"{entry.path}: array {name!r} checksum mismatch")
+        if marker.get("attrs_checksum") != hashlib.sha256(canonical_json(entry.attrs).encode()).hexdigest():
+            raise CorruptEntry(f"{entry.path}: attributes changed after commit")
+
+    def verify(self, stage: str, key: str) -> bool:
+        try:
+            self.open(stage, key, verify=True)
+            return True
+        except (KeyError, CorruptEntry):
+            return False
+
+    def get_valid(self, stage: str, key: str) -> CacheEntry | None:
+        """The entry if committed and verified; a corrupt one is deleted (to be recomputed)."""
+        try:
+            return self.open(stage, key, verify=True)
+        except KeyError:
+            return None
+        except CorruptEntry:
+            self.delete(stage, key)
+            return None
+
+    def delete(self, stage: str, key: str) -> None:
+        path = self.path(stage, key)
+        if path.exists():
+            trash = self.staging_dir / f"deleted-{uuid.uuid4().hex}"
+            os.replace(path, trash)  # out of sight atomically, then removed
+            shutil.rmtree(trash, ignore_errors=True)
+
+    def put(self, stage: str, key: str, arrays: dict | None = None, attrs: dict | None = None,
+            chunks: dict | None = None) -> CacheEntry:
+        """Write and commit an entry atomically; returns the committed entry."""
+        arrays = {k: np.asarray(v) for k, v in (arrays or {}).items()}
+        attrs = json.loads(canonical_json(attrs or {}))
+        staging = self.staging_dir / f"{stage}-{key[:16]}-{uuid.uuid4().hex}.zarr"
+        try:
+            group = zarr.open_group(str(staging), mode="w")
+            sums = {}
+            for name, value in arrays.items():
+                fill = np.nan if value.dtype.kind == "f" else 0
+                chunk = (chunks or {}).get(name) or _chunks(value.shape, value.dtype)
+                arr = group.create_array(name, shape=value.shape, dtype=value.dtype, chunks=chunk or None,
+                                         fill_value=fill, compressors=[_COMPRESSOR])
+                if value.size:
+                    arr[...] = value
+                sums[name] = _checksum(value)
+            group.attrs["data"] = attrs
+            group.attrs[_MARKER] = {"checksums": sums, "stage": stage, "key": key, "written": time.time(),
+                                    "attrs_checksum": hashlib.sha256(canonical_json(attrs).encode()).hexdigest()}
+            final = self.path(stage, key)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.rename(staging, final)
+            except OSError:
+                if not final.exists():
+                    raise
+                # another writer committed the same key first; equal keys mean equal contents
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging, ignore_errors=True)
+        return self.open(stage, key)
+
+    def entries(self) -> list[dict]:
+        """Committed and broken entries: stage, key, bytes, complete."""
+        rows = []
+        for stage_dir in sorted(p for p in self.entries_dir.iterdir() if p.is_dir()):
+            for path in sorted(stage_dir.glob("*.zarr")):
+                key = path.name[:-5]
+                size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+                rows.append({"stage": stage_dir.name, "key": key, "bytes": size,
+                             "complete": self.exists(stage_dir.name, key)})
+        return rows
+
+    def gc(self, keep: set[tuple[str, str]]) -> list[tuple[str, str]]:
+        """Delete every entry not in ``keep`` (pairs of stage, key); returns what was deleted."""
+        removed = []
+        for row in self.entries():
+            pair = (row["stage"], row["key"])
+            if pair not in keep:
+                self.delete(*pair)
+                removed.append(pair)
+        return removed

@@ -1,0 +1,62 @@
+"""The cache-or-compute step every stage task shares, and the cache-hit mark in the UI."""
+
+import logging
+import time
+from typing import Callable
+
+from storage import StageCache, stage_key
+
+from .refs import STAGE_VERSIONS, StageRef
+
+__all__ = ["run_stage", "open_input"]
+
+
+def _logger():
+    try:
+        from prefect import get_run_logger
+
+        return get_run_logger()
+    except Exception:  # outside a Prefect run (library use)
+        return logging.getLogger("anthrotap.tasks")
+
+
+def _mark(stage: str, hit: bool) -> None:
+    """Rename the running task run to say hit or miss (visible in the UI's run graph and lists)."""
+    try:
+        from prefect.client.orchestration import get_client
+        from prefect.runtime import task_run
+
+        if task_run.id:
+            with get_client(sync_client=True) as client:
+                client.set_task_run_name(task_run.id, f"{stage} · {'cache hit' if hit else 'computed'}")
+    except Exception:  # the mark is a convenience; never fail a stage for it
+        pass
+
+
+def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | str],
+              compute: Callable[[StageCache], tuple[dict, dict]], force: bool = False) -> StageRef:
+    """Return the committed entry for (stage, version, config, inputs), computing it if needed.
+
+    ``compute(cache)`` returns (arrays, attrs); it is called only on a miss (or when forced),
+    and a corrupt committed entry counts as a miss (it is deleted and recomputed).
+    """
+    cache = StageCache(cache_root)
+    keys = {name: (ref.key if isinstance(ref, StageRef) else str(ref)) for name, ref in inputs.items()}
+    key = stage_key(stage, STAGE_VERSIONS[stage], config, keys)
+    log = _logger()
+    start = time.perf_counter()
+    if not force and cache.get_valid(stage, key) is not None:
+        log.info("%s: cache hit %s", stage, key[:12])
+        _mark(stage, True)
+        return StageRef(stage=stage, key=key, hit=True, seconds=time.perf_counter() - start)
+    arrays, attrs = compute(cache)
+    cache.put(stage, key, arrays, attrs)
+    seconds = time.perf_counter() - start
+    log.info("%s: computed %s in %.2f s", stage, key[:12], seconds)
+    _mark(stage, False)
+    return StageRef(stage=stage, key=key, hit=False, seconds=seconds)
+
+
+def open_input(cache: StageCache, ref: StageRef):
+    """The committed entry behind a reference (verified)."""
+    return cache.open(ref.stage, ref.key, verify=True)

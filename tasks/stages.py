@@ -1,0 +1,173 @@
+"""One Prefect task per stage: decode, mesh recovery, projection, visibility, flow, filtering,
+metrics, export. Each is a thin wrapper: key -> cache hit, or read inputs, call :mod:`anthrotap`,
+write the result."""
+
+import numpy as np
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from anthrotap.annotate import AnnotateConfig
+from anthrotap.export import export_video_labels, safe_name, write_mesh_overlay_video
+from anthrotap.filtering import filter_tracks, training_visibility
+from anthrotap.flow import compute_flows
+from anthrotap.mesh_recovery import mesh_arrays, meshes_from_arrays, recover_meshes
+from anthrotap.metrics import trajectory_complexity, trajectory_diversity
+from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
+from anthrotap.sources import VideoSource
+from anthrotap.video import DecodeConfig, content_hash, read_frames
+
+from .refs import StageRef
+from .runner import open_input, run_stage
+
+__all__ = ["decode", "mesh_recovery", "projection", "visibility", "optical_flow", "filtering", "metrics", "export"]
+
+_TASK = dict(cache_policy=NO_CACHE, retries=0)
+
+
+def _frames(cache, ref: StageRef):
+    entry = open_input(cache, ref)
+    return entry.array("frames"), float(entry.attrs["fps"])
+
+
+def _meshes(cache, ref: StageRef, config: AnnotateConfig):
+    entry = open_input(cache, ref)
+    return meshes_from_arrays(entry.arrays(), entry.attrs, smpl_model_path=config.mesh_recovery.smpl_model_path)
+
+
+@task(name="decode", **_TASK)
+def decode(cache_root: str, source: VideoSource, config: DecodeConfig, force: bool = False) -> StageRef:
+    digest = content_hash(source.decode_input)  # the root key: what the video is, not where
+
+    def compute(cache):
+        frames, fps = read_frames(source.decode_input, config)
+        return {"frames": frames}, {"fps": source.fps or fps, "source": source.name}
+
+    return run_stage(cache_root, "decode", {"decode": config, "fps": source.fps}, {"content": digest}, compute, force)
+
+
+@task(name="mesh_recovery", **_TASK)
+def mesh_recovery(cache_root: str, decoded: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
+    rec = config.mesh_recovery
+    inputs = {"decode": decoded}
+    if rec.backend == "precomputed" and rec.precomputed_path is not None:
+        inputs["precomputed"] = content_hash(rec.precomputed_path)
+
+    def compute(cache):
+        frames, fps = _frames(cache, decoded)
+        return mesh_arrays(recover_meshes(frames, fps, rec))
+
+    return run_stage(cache_root, "mesh_recovery", rec, inputs, compute, force)
+
+
+@task(name="projection", **_TASK)
+def projection(cache_root: str, meshes: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
+    def compute(cache):
+        m = _meshes(cache, meshes, config)
+        rest = np.nan_to_num(m.vertices[m.tracked][0]) if m.body_model != "anny" and m.tracked.any() else None
+        if rest is None:
+            from anthrotap.body import load_body_model
+
+            rest = load_body_model().rest_vertices
+        ids = sample_track_vertices(rest, config.tracks)
+        p = project_tracks(m.vertices, m.tracked, ids, m.intrinsics)
+        return {"tracks": p.tracks, "tracked": p.tracked, "in_view": p.in_view, "person": p.person,
+                "vertex": p.vertex, "vertex_ids": ids}, {}
+
+    return run_stage(cache_root, "projection", config.tracks, {"mesh_recovery": meshes}, compute, force)
+
+
+@task(name="visibility", **_TASK)
+def visibility(cache_root: str, meshes: StageRef, projected: StageRef, config: AnnotateConfig,
+               force: bool = False) -> StageRef:
+    def compute(cache):
+        m = _meshes(cache, meshes, config)
+        p = open_input(cache, projected)
+        vis = visibility_sequence(m.vertices, m.tracked, m.faces, p.array("vertex_ids"), config.visibility)
+        return {"visible": vis & p.array("in_view")}, {}
+
+    return run_stage(cache_root, "visibility", config.visibility, {"mesh_recovery": meshes, "projection": projected},
+                     compute, force)
+
+
+@task(name="flow", **_TASK)
+def optical_flow(cache_root: str, decoded: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
+    def compute(cache):
+        frames, _ = _frames(cache, decoded)
+        fwd, bwd = compute_flows(frames, config.flow)
+        # half precision: 0.01 px steps below 16 px, far under the flow's own error (see docs)
+        return {"forward": fwd.astype(np.float16), "backward": bwd.astype(np.float16)}, {}
+
+    return run_stage(cache_root, "flow", config.flow, {"decode": decoded}, compute, force)
+
+
+@task(name="filtering", **_TASK)
+def filtering(cache_root: str, projected: StageRef, visible: StageRef, flows: StageRef, config: AnnotateConfig,
+              force: bool = False) -> StageRef:
+    def compute(cache):
+        p, v, f = (open_input(cache, r) for r in (projected, visible, flows))
+        vis = v.array("visible")
+        result = filter_tracks(p.array("tracks"), p.array("tracked"), vis, f.array("forward").astype(np.float32),
+                               f.array("backward").astype(np.float32), config.filtering)
+        label = training_visibility(result, p.array("tracked"), vis)
+        return {"reliable": result.reliable, "erroneous": result.erroneous, "ratio": result.ratio,
+                "keep": result.keep, "valid_transition": result.valid_transition, "label_visible": label}, {}
+
+    return run_stage(cache_root, "filtering", config.filtering,
+                     {"projection": projected, "visibility": visible, "flow": flows}, compute, force)
+
+
+@task(name="metrics", **_TASK)
+def metrics(cache_root: str, decoded: StageRef, meshes: StageRef, projected: StageRef, filtered: StageRef,
+            force: bool = False) -> StageRef:
+    def compute(cache):
+        d, m, p, f = (open_input(cache, r) for r in (decoded, meshes, projected, filtered))
+        H, W = d.group["frames"].shape[1:3]
+        tracks, label = p.array("tracks"), f.array("label_visible")
+        tracked = m.array("tracked")
+        attrs = {"frames": int(tracked.shape[1]), "size_hw": [int(H), int(W)], "people": int(tracked.shape[0]),
+                 "people_per_frame": tracked.sum(0).tolist(), "tracks": int(tracks.shape[0]),
+                 "tracks_kept": int(f.array("keep").sum()),
+                 "complexity": float(trajectory_complexity(tracks, label, (H, W))),
+                 "diversity": float(trajectory_diversity(tracks, label, (H, W))),
+                 "flagged_frames": int(m.array("flagged").sum())}
+        return {}, attrs
+
+    return run_stage(cache_root, "metrics", {}, {"decode": decoded, "mesh_recovery": meshes, "projection": projected,
+                                                 "filtering": filtered}, compute, force)
+
+
+@task(name="export", **_TASK)
+def export(cache_root: str, source: VideoSource, output_root: str, decoded: StageRef, meshes: StageRef,
+           projected: StageRef, filtered: StageRef, measured: StageRef, config: AnnotateConfig,
+           force: bool = False) -> StageRef:
+    from pathlib import Path
+
+    name = safe_name(source.name.replace("/", "__"))
+
+    def compute(cache):
+        frames, fps = _frames(cache, decoded)
+        p, f = open_input(cache, projected), open_input(cache, filtered)
+        outputs = export_video_labels(output_root, name, frames, fps, p.array("tracks"), f.array("label_visible"),
+                                      config.export)
+        m = _meshes(cache, meshes, config)
+        if m.n_people:
+            from anthrotap.camera import project
+
+            pick = np.linspace(0, m.vertices.shape[2] - 1, min(1500, m.vertices.shape[2])).astype(np.int64)
+            pts, _ = project(m.vertices[:, :, pick], m.intrinsics)
+            outputs["mesh_overlay"] = str(write_mesh_overlay_video(Path(output_root) / "meshes" / f"{name}.mp4",
+                                                                    frames, pts, m.tracked, fps))
+        return {}, {"outputs": outputs, "name": name}
+
+    # the output folder is part of the key: exporting elsewhere writes the files there
+    args = ("export", {"export": config.export, "output_root": str(Path(output_root).resolve())},
+            {"decode": decoded, "mesh_recovery": meshes, "projection": projected, "filtering": filtered,
+             "metrics": measured}, compute)
+    ref = run_stage(cache_root, *args, force=force)
+    if ref.hit:  # the entry says it was written; if files were removed since, write them again
+        from storage import StageCache
+
+        outputs = StageCache(cache_root).open("export", ref.key).attrs["outputs"]
+        if not all(Path(v).exists() for k, v in outputs.items() if k != "tracks_exported"):
+            ref = run_stage(cache_root, *args, force=True)
+    return ref
