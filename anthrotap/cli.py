@@ -52,34 +52,69 @@ def demo(
 
 @app.command()
 def annotate(
-    paths: list[Path] = typer.Argument(..., help="video files or frame folders"),
+    paths: list[Path] = typer.Argument(None, help="video files or frame folders"),
+    letsdance: Path = typer.Option(None, help="a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)"),
     out: Path = typer.Option(Path("outputs/annotate"), help="output root"),
-    backend: str = typer.Option("fit", help="mesh recovery backend: fit | precomputed"),
+    cache: Path = typer.Option(Path(".cache/stages"), help="stage cache root (Zarr)"),
+    config: Path = typer.Option(None, help="JSON file with AnnotateConfig fields (every stage's settings)"),
+    backend: str = typer.Option(None, help="mesh recovery backend: fit | precomputed"),
     precomputed: Path = typer.Option(None, help="schema .npz of precomputed HMR results (one video)"),
     smpl_model: Path = typer.Option(None, help="converted SMPL .npz for SMPL results"),
-    max_side: int = typer.Option(640, help="decode frames to this longest side"),
+    max_side: int = typer.Option(None, help="decode frames to this longest side (default 640)"),
     max_frames: int = typer.Option(None, help="only the first frames"),
+    tau_dist: float = typer.Option(None, help="filtering: tau_dist"),
+    tau_ratio: float = typer.Option(None, help="filtering: tau_ratio"),
+    force: list[str] = typer.Option(None, help="recompute this stage even if cached (repeatable)"),
 ) -> None:
-    """Annotate real videos in process: meshes, tracks, visibility, filtering, .npy + overlays."""
-    from .annotate import AnnotateConfig, annotate_video
-    from .errors import AnthroTAPError
-    from .mesh_recovery import MeshRecoveryConfig
-    from .video import DecodeConfig
+    """Run the Prefect flow ``annotate`` on videos without a deployment (progress bar per video)."""
+    import json
+    import os
 
-    config = AnnotateConfig(decode=DecodeConfig(max_side=max_side, max_frames=max_frames),
-                            mesh_recovery=MeshRecoveryConfig(backend=backend, precomputed_path=precomputed,
-                                                             smpl_model_path=smpl_model))
-    failed = 0
-    for path in paths:
-        try:
-            s = annotate_video(path, out, config)
-        except AnthroTAPError as exc:  # one bad video never stops the others
-            failed += 1
-            typer.echo(f"FAILED {exc}", err=True)
-            continue
-        typer.echo(f"{path}: {s['frames']} frames, {s['people']} people, "
-                   f"{s['tracks_kept']}/{s['tracks']} tracks kept -> {s['outputs']['labels']}")
-    raise typer.Exit(1 if failed else 0)
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    from .annotate import AnnotateConfig
+    from .sources import discover_inputs, discover_letsdance
+
+    data = json.loads(config.read_text()) if config else {}
+    cfg = AnnotateConfig(**data)
+    updates = {}
+    if backend or precomputed or smpl_model:
+        updates["mesh_recovery"] = cfg.mesh_recovery.model_copy(update={k: v for k, v in {
+            "backend": backend, "precomputed_path": precomputed, "smpl_model_path": smpl_model}.items() if v})
+    if max_side or max_frames:
+        updates["decode"] = cfg.decode.model_copy(update={k: v for k, v in {
+            "max_side": max_side, "max_frames": max_frames}.items() if v})
+    if tau_dist is not None or tau_ratio is not None:
+        updates["filtering"] = cfg.filtering.model_copy(update={k: v for k, v in {
+            "tau_dist": tau_dist, "tau_ratio": tau_ratio}.items() if v is not None})
+    cfg = AnnotateConfig(**{**cfg.model_dump(), **{k: v.model_dump() for k, v in updates.items()}})
+    sources = discover_inputs([str(p) for p in paths or []])
+    if letsdance:
+        sources += discover_letsdance(letsdance)[0]
+    if not sources:
+        raise typer.BadParameter("give video files, frame folders or --letsdance ROOT")
+    from flows.annotate import AnnotateParameters, annotate_sources
+
+    params = AnnotateParameters(output_root=str(out), cache_root=str(cache), config=cfg, force=list(force or []))
+    import time
+
+    from flows.report import dataset_summary, write_dataset_summary
+
+    rows, failures, start = [], [], time.perf_counter()
+    with typer.progressbar(sources, label="annotating", item_show_func=lambda s: s.name if s else "") as bar:
+        for source in bar:
+            summary = annotate_sources([source], params)
+            rows += summary["videos"]
+            failures += summary["failed"]
+            for f in summary["failed"]:
+                typer.echo(f"\nFAILED {f['name']}: {f['error']}", err=True)
+            for v in summary["videos"]:
+                hits = sum(v["cache_hit"].values())
+                typer.echo(f"\n{v['name']}: {v['frames']} frames, {v['people']} people, {v['tracks_kept']}/{v['tracks']}"
+                           f" tracks kept, {hits}/{len(v['cache_hit'])} stages cached -> {v['outputs']['labels']}")
+    total = dataset_summary(rows, failures, [], time.perf_counter() - start)
+    typer.echo(f"{len(rows)} videos done, {len(failures)} failed; summary {write_dataset_summary(out, total)}")
+    raise typer.Exit(1 if failures else 0)
 
 
 @app.command("convert-hmr")

@@ -20,7 +20,7 @@ from tasks.stages import decode, export, filtering, mesh_recovery, metrics, opti
 
 from .report import dataset_summary, video_report, video_row, write_dataset_summary
 
-__all__ = ["AnnotateParameters", "annotate", "annotate_one"]
+__all__ = ["AnnotateParameters", "annotate", "annotate_sources", "annotate_one"]
 
 STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export")
 
@@ -74,9 +74,19 @@ def annotate_one(source: VideoSource, params: AnnotateParameters) -> dict:
 @flow(name="annotate", log_prints=True)
 def annotate(params: AnnotateParameters = AnnotateParameters()) -> dict:
     """Annotate every input video; returns the dataset summary (also written to the output root)."""
+    sources, skipped = _sources(params)
+    return _run(sources, skipped, params)
+
+
+@flow(name="annotate", flow_run_name="annotate {sources[0].name}")
+def annotate_sources(sources: list[VideoSource], params: AnnotateParameters) -> dict:
+    """The same flow over an explicit list of sources (the CLI calls it once per video)."""
+    return _run(sources, [], params)
+
+
+def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParameters) -> dict:
     log = get_run_logger()
     StageCache(params.cache_root).clean_staging(older_than_s=3600)  # writers of a crashed run
-    sources, skipped = _sources(params)
     if skipped:
         log.warning("skipped %d files that are not Let's Dance frames, e.g. %s", len(skipped), skipped[:3])
     log.info("annotating %d videos", len(sources))

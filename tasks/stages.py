@@ -34,6 +34,11 @@ def _meshes(cache, ref: StageRef, config: AnnotateConfig):
     return meshes_from_arrays(entry.arrays(), entry.attrs, smpl_model_path=config.mesh_recovery.smpl_model_path)
 
 
+def _nanmedian(a) -> float | None:
+    a = np.asarray(a, float)
+    return float(np.nanmedian(a)) if np.isfinite(a).any() else None
+
+
 @task(name="decode", **_TASK)
 def decode(cache_root: str, source: VideoSource, config: DecodeConfig, force: bool = False) -> StageRef:
     digest = content_hash(source.decode_input)  # the root key: what the video is, not where
@@ -129,7 +134,10 @@ def metrics(cache_root: str, decoded: StageRef, meshes: StageRef, projected: Sta
                  "tracks_kept": int(f.array("keep").sum()),
                  "complexity": float(trajectory_complexity(tracks, label, (H, W))),
                  "diversity": float(trajectory_diversity(tracks, label, (H, W))),
-                 "flagged_frames": int(m.array("flagged").sum())}
+                 "flagged_frames": int(m.array("flagged").sum()),
+                 "frames_with_mesh_per_person": tracked.sum(1).tolist(),
+                 "fit_residual_px_median": _nanmedian(m.array("residual_px")),
+                 "body_model": m.attrs["body_model"]}
         return {}, attrs
 
     return run_stage(cache_root, "metrics", {}, {"decode": decoded, "mesh_recovery": meshes, "projection": projected,

@@ -1,4 +1,4 @@
-"""The in-process pipeline on the real two-person clip, through the CLI (and a bad file beside it)."""
+"""The annotate flow on the real two-person clip, through the CLI (and a bad file beside it)."""
 
 import json
 import subprocess
@@ -18,7 +18,8 @@ def run(sample_video, tmp_path_factory):
     bad = out / "notes.mp4"
     bad.write_text("this is not a video")
     proc = subprocess.run([sys.executable, "-m", "anthrotap.cli", "annotate", str(bad), str(sample_video), "--out",
-                           str(out), "--max-frames", "100", "--max-side", "480"], capture_output=True, text=True)
+                           str(out), "--cache", str(out / "cache"), "--max-frames", "100", "--max-side", "480"],
+                          capture_output=True, text=True)
     return out, proc
 
 
@@ -31,7 +32,7 @@ def test_bad_file_is_reported_and_the_video_still_annotated(run):
 
 def test_labels_and_summary_of_the_real_clip(run):
     out, _ = run
-    summary = json.loads((out / "summary" / "sports2d_demo.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())["videos"][0]
     assert summary["frames"] == 100 and summary["people"] >= 1 and summary["body_model"] == "anny"
     assert max(summary["frames_with_mesh_per_person"]) >= 30
     assert summary["fit_residual_px_median"] < 10
