@@ -86,7 +86,7 @@ def annotate_sources(sources: list[VideoSource], params: AnnotateParameters) -> 
 
 def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParameters) -> dict:
     log = get_run_logger()
-    StageCache(params.cache_root).clean_staging(older_than_s=3600)  # writers of a crashed run
+    StageCache(params.cache_root).clean_staging(older_than_s=6 * 3600)  # writers of a crashed run
     if skipped:
         log.warning("skipped %d files that are not Let's Dance frames, e.g. %s", len(skipped), skipped[:3])
     log.info("annotating %d videos", len(sources))

@@ -10,7 +10,7 @@ Commit protocol (a reader never sees a partial entry): write the group under
 marker with the checksums, then rename the directory into place (atomic within one file
 system). If the destination already exists (another writer of the same key won), the staging
 copy is discarded: equal keys mean equal contents. Stale staging directories left by a crash are
-removed at start (:meth:`StageCache.clean_staging`). Floats use NaN as the fill value, so a
+removed at start (:meth:`StageCache.clean_staging`: the writer's host and pid are in the name). Floats use NaN as the fill value, so a
 chunk missing after a crash reads as NaN and fails verification instead of passing as zeros.
 
 Chunking: arrays whose first axis is time are chunked per frame (or a few frames), everything
@@ -25,6 +25,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import time
 import uuid
 from contextlib import contextmanager
@@ -39,6 +40,27 @@ __all__ = ["stage_key", "StageCache", "CacheEntry", "CorruptEntry", "canonical_j
 
 _MARKER = "anthrotap_complete"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+
+
+_HOST = socket.gethostname().replace("-", "_")
+
+
+def _staging_owner(name: str) -> tuple[str, int] | None:
+    """(host, pid) of a staging directory name ``<stage>-<key>-<host>-<pid>-<uuid>.zarr``."""
+    parts = name.split("-")
+    if len(parts) < 5 or not parts[-2].isdigit():
+        return None
+    return parts[-3], int(parts[-2])
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 class CorruptEntry(Exception):
@@ -112,11 +134,18 @@ class StageCache:
         return self.entries_dir / stage / f"{key}.zarr"
 
     def clean_staging(self, older_than_s: float = 0.0) -> int:
-        """Remove staging directories (left by crashed writers) older than ``older_than_s``."""
+        """Remove staging directories left by crashed writers: those of a process of this host
+        that no longer runs, and any older than ``older_than_s`` (writers on other hosts)."""
         removed = 0
         now = time.time()
         for item in self.staging_dir.iterdir():
-            if now - item.stat().st_mtime >= older_than_s:
+            owner = _staging_owner(item.name)
+            dead = owner is not None and owner[0] == _HOST and not _alive(owner[1])
+            try:
+                old = now - item.stat().st_mtime >= older_than_s
+            except FileNotFoundError:
+                continue
+            if dead or old:
                 shutil.rmtree(item, ignore_errors=True)
                 removed += 1
         return removed
@@ -192,7 +221,7 @@ class StageCache:
         """Write and commit an entry atomically; returns the committed entry."""
         arrays = {k: np.asarray(v) for k, v in (arrays or {}).items()}
         attrs = json.loads(canonical_json(attrs or {}))
-        staging = self.staging_dir / f"{stage}-{key[:16]}-{uuid.uuid4().hex}.zarr"
+        staging = self.staging_dir / f"{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.zarr"
         try:
             group = zarr.open_group(str(staging), mode="w")
             sums = {}

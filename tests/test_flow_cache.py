@@ -1,0 +1,130 @@
+"""The annotate flow on a real Prefect server with the Zarr cache on disk (tiny real clip).
+
+First run computes every stage; the second is all cache hits; a new tau_dist recomputes only
+filtering and what follows; a tampered entry is detected and recomputed; a run killed with
+SIGKILL resumes; a batch with a corrupt video completes the others and reports the bad one.
+"""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from anthrotap.annotate import AnnotateConfig
+from anthrotap.export import load_training_npy
+from anthrotap.filtering import FilterParams
+from anthrotap.video import DecodeConfig
+from storage import StageCache
+
+pytestmark = pytest.mark.slow
+
+UPSTREAM = ("decode", "mesh_recovery", "projection", "visibility", "flow")
+DOWNSTREAM = ("filtering", "metrics", "export")
+
+
+@pytest.fixture(scope="module")
+def server():
+    os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+    os.environ["DO_NOT_TRACK"] = "1"
+    from prefect.settings import get_current_settings
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield get_current_settings().api.url
+
+
+@pytest.fixture(scope="module")
+def clip(sample_video, tmp_path_factory):
+    """The first 24 frames of the real clip as a small file (fast stages)."""
+    from anthrotap.export import write_video
+    from anthrotap.video import read_frames
+
+    frames, fps = read_frames(sample_video, DecodeConfig(max_frames=24, max_side=320))
+    return write_video(tmp_path_factory.mktemp("clip") / "clip.mp4", frames, fps)
+
+
+def _params(clip, tmp_path, **config):
+    from flows.annotate import AnnotateParameters
+
+    return AnnotateParameters(inputs=[str(clip)], output_root=str(tmp_path / "out"), cache_root=str(tmp_path / "cache"),
+                              config=AnnotateConfig(**config))
+
+
+def _hits(summary):
+    return summary["videos"][0]["cache_hit"]
+
+
+def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
+    from flows.annotate import annotate
+
+    params = _params(clip, tmp_path)
+    cold = annotate(params)
+    assert cold["failed"] == [] and not any(_hits(cold).values())
+    labels = load_training_npy(cold["videos"][0]["outputs"]["labels"])
+    assert labels["tracks"].shape[0] == 24 and np.isfinite(labels["tracks"]).all()
+    warm = annotate(params)
+    assert all(_hits(warm).values())
+    assert warm["videos"][0]["tracks_kept"] == cold["videos"][0]["tracks_kept"]
+    retuned = annotate(params.model_copy(update={"config": AnnotateConfig(filtering=FilterParams(tau_dist=2.5))}))
+    hits = _hits(retuned)
+    assert all(hits[s] for s in UPSTREAM) and not any(hits[s] for s in DOWNSTREAM)
+    cache = StageCache(params.cache_root)
+    assert all(cache.verify(r["stage"], r["key"]) for r in cache.entries())
+
+
+def test_tampered_entry_is_recomputed(server, clip, tmp_path):
+    from flows.annotate import annotate
+
+    params = _params(clip, tmp_path)
+    annotate(params)
+    cache = StageCache(params.cache_root)
+    (mesh,) = [r for r in cache.entries() if r["stage"] == "mesh_recovery"]
+    chunk = next(f for f in (cache.path("mesh_recovery", mesh["key"]) / "param_transl").rglob("*")
+                 if f.is_file() and f.name != "zarr.json")
+    chunk.write_bytes(b"garbage")
+    again = annotate(params)
+    hits = _hits(again)
+    assert hits["decode"] and hits["flow"] and not hits["mesh_recovery"]
+    assert cache.verify("mesh_recovery", mesh["key"])  # the same key, committed again
+
+
+def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path):
+    from flows.annotate import annotate
+
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(clip.read_bytes()[:2000])  # truncated mp4
+    params = _params(clip, tmp_path).model_copy(update={"inputs": [str(broken), str(clip)]})
+    summary = annotate(params)
+    assert [v["name"] for v in summary["videos"]] == ["clip"]
+    assert [f["name"] for f in summary["failed"]] == ["broken"]
+    assert "broken.mp4" in summary["failed"][0]["error"]
+
+
+def test_killed_run_resumes_from_the_cache(server, clip, tmp_path):
+    from flows.annotate import annotate
+
+    params = _params(clip, tmp_path)
+    env = {**os.environ, "PREFECT_API_URL": server}
+    proc = subprocess.Popen([sys.executable, "-m", "anthrotap.cli", "annotate", str(clip), "--out", params.output_root,
+                             "--cache", params.cache_root], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cache_dir = tmp_path / "cache" / "entries" / "decode"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (cache_dir.is_dir() and any(cache_dir.iterdir())):
+        time.sleep(0.05)
+    time.sleep(0.5)  # mid-way: mesh recovery / flow are running
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    cache = StageCache(params.cache_root)
+    done_before = {r["stage"] for r in cache.entries()}
+    assert "decode" in done_before and "export" not in done_before
+    resumed = annotate(params)
+    hits = _hits(resumed)
+    assert hits["decode"] and not hits["export"]
+    assert {s for s, h in hits.items() if h} == done_before  # only the unfinished stages ran
+    assert all(cache.verify(r["stage"], r["key"]) for r in cache.entries())
+    assert not any(cache.staging_dir.iterdir())  # the killed writer's staging was cleaned at start

@@ -1,0 +1,112 @@
+"""The content-addressed Zarr cache: keys, atomic commits, verification, cleanup."""
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from anthrotap.filtering import FilterParams
+from storage import CorruptEntry, StageCache, stage_key
+
+
+def test_keys_are_deterministic_and_change_with_every_part():
+    base = stage_key("filtering", 1, FilterParams(), {"flow": "a", "projection": "b"})
+    assert base == stage_key("filtering", 1, FilterParams(), {"projection": "b", "flow": "a"})  # order-free
+    assert len(base) == 64
+    assert base != stage_key("filtering", 2, FilterParams(), {"flow": "a", "projection": "b"})
+    assert base != stage_key("filtering", 1, FilterParams(tau_dist=2.0), {"flow": "a", "projection": "b"})
+    assert base != stage_key("filtering", 1, FilterParams(), {"flow": "c", "projection": "b"})
+    assert base != stage_key("metrics", 1, FilterParams(), {"flow": "a", "projection": "b"})
+
+
+def test_put_open_roundtrip(tmp_path):
+    cache = StageCache(tmp_path)
+    arrays = {"flow": np.random.default_rng(0).normal(size=(5, 20, 30, 2)).astype(np.float16),
+              "mask": np.array([[True, False]]), "empty": np.zeros((0, 3), np.float32)}
+    cache.put("flow", "k1", arrays, {"fps": 30.0, "name": "x"})
+    entry = cache.open("flow", "k1", verify=True)
+    for name, value in arrays.items():
+        np.testing.assert_array_equal(entry.array(name), value)
+    assert entry.attrs == {"fps": 30.0, "name": "x"}
+    assert cache.exists("flow", "k1") and not cache.exists("flow", "k2")
+    assert [(r["stage"], r["key"], r["complete"]) for r in cache.entries()] == [("flow", "k1", True)]
+    assert not any(cache.staging_dir.iterdir())
+
+
+def _chunk_files(path: Path, name: str):
+    return [f for f in (path / name).rglob("*") if f.is_file() and f.name != "zarr.json"]
+
+
+def test_tampered_and_truncated_entries_are_detected_and_dropped(tmp_path):
+    cache = StageCache(tmp_path)
+    cache.put("s", "a", {"x": np.arange(1000, dtype=np.float32)})
+    cache.put("s", "b", {"x": np.arange(1000, dtype=np.float32)}, {"n": 1})
+    chunk = _chunk_files(cache.path("s", "a"), "x")[0]
+    chunk.write_bytes(chunk.read_bytes()[:-7])  # truncated chunk
+    with pytest.raises(CorruptEntry):
+        cache.open("s", "a", verify=True)
+    assert cache.get_valid("s", "a") is None and not cache.path("s", "a").exists()  # deleted for recompute
+    meta = cache.path("s", "b") / "zarr.json"
+    doc = json.loads(meta.read_text())
+    doc["attributes"]["data"]["n"] = 2  # edited metadata
+    meta.write_text(json.dumps(doc))
+    assert not cache.verify("s", "b")
+
+
+def test_missing_chunks_read_as_nan_and_fail_verification(tmp_path):
+    cache = StageCache(tmp_path)
+    cache.put("s", "a", {"x": np.ones((8, 600, 600), np.float32)})  # chunked per frame
+    files = _chunk_files(cache.path("s", "a"), "x")
+    assert len(files) > 1
+    files[0].unlink()
+    assert np.isnan(zarr.open_group(str(cache.path("s", "a")), mode="r")["x"][...]).any()
+    assert not cache.verify("s", "a")
+
+
+def test_uncommitted_writes_are_invisible_and_cleaned(tmp_path):
+    cache = StageCache(tmp_path)
+    import socket
+
+    dead_pid = 2 ** 22 + 12345  # above the usual pid_max: no such process
+    partial = cache.staging_dir / f"flow-abc-{socket.gethostname().replace('-', '_')}-{dead_pid}-u1.zarr"
+    live = cache.staging_dir / f"flow-abd-{socket.gethostname().replace('-', '_')}-{__import__('os').getpid()}-u2.zarr"
+    live.mkdir()
+    zarr.open_group(str(partial), mode="w").create_array("x", shape=(3,), dtype="f4")
+    (cache.entries_dir / "flow").mkdir()
+    zarr.open_group(str(cache.path("flow", "nomarker")), mode="w")  # a group without the marker
+    assert not cache.exists("flow", "nomarker")
+    with pytest.raises(CorruptEntry, match="marker"):
+        cache.open("flow", "nomarker")
+    assert cache.clean_staging(older_than_s=3600) == 1 and not partial.exists() and live.exists()
+
+
+def test_concurrent_writers_of_one_key(tmp_path):
+    cache = StageCache(tmp_path)
+    value = np.arange(200000, dtype=np.float64)
+    errors = []
+
+    def write():
+        try:
+            StageCache(tmp_path).put("s", "same", {"x": value})
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    np.testing.assert_array_equal(cache.open("s", "same", verify=True).array("x"), value)
+    assert not any(cache.staging_dir.iterdir())
+
+
+def test_gc_keeps_only_what_is_referenced(tmp_path):
+    cache = StageCache(tmp_path)
+    for key in "abc":
+        cache.put("s", key, {"x": np.zeros(2)})
+    assert sorted(cache.gc({("s", "b")})) == [("s", "a"), ("s", "c")]
+    assert [r["key"] for r in cache.entries()] == ["b"]
