@@ -117,6 +117,17 @@ def annotate(
     raise typer.Exit(1 if failures else 0)
 
 
+@app.command("make-sample")
+def make_sample(
+    video: Path = typer.Argument(Path("data/samples/sports2d_demo.mp4"), help="source clip"),
+    root: Path = typer.Option(Path("data/letsdance_sample"), help="Let's Dance-like root to write"),
+) -> None:
+    """Lay the sample clip out like a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)."""
+    from .sample import make_letsdance_sample
+
+    typer.echo(f"sample Let's Dance root: {make_letsdance_sample(video, root)}")
+
+
 @app.command("convert-hmr")
 def convert_hmr(
     source: Path = typer.Argument(..., help="PHALP/4D-Humans .pkl or TokenHMR demo tensors (.pkl/.npz)"),

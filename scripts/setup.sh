@@ -35,3 +35,5 @@ if [ ! -f data/samples/sports2d_demo.mp4 ]; then
   mkdir -p data/samples && mv "$tmp/Sports2D/Demo/demo.mp4" data/samples/sports2d_demo.mp4
   rm -rf "$tmp"
 fi
+# ... and laid out like a Let's Dance root: the letsdance deployment's default input.
+[ -f data/letsdance_sample/rgb/sports2d/demo_b_0090.jpg ] || .venv/bin/anthrotap make-sample
