@@ -158,5 +158,79 @@ def convert_hmr(
     typer.echo(f"wrote {save_hmr_npz(out, results)} ({len(results['frame'])} rows)")
 
 
+cache_app = typer.Typer(help="The stage cache: ls | du | verify | gc.")
+app.add_typer(cache_app, name="cache")
+CACHE_OPT = typer.Option(Path(".cache/stages"), "--cache", help="stage cache root")
+
+
+@cache_app.command("ls")
+def cache_ls(cache: Path = CACHE_OPT) -> None:
+    """List entries: stage, key, size, committed."""
+    from storage import StageCache
+
+    for row in StageCache(cache).entries():
+        typer.echo(f"{row['stage']:14s} {row['key'][:16]}  {row['bytes'] / 1e6:9.2f} MB  "
+                   f"{'complete' if row['complete'] else 'INCOMPLETE'}")
+
+
+@cache_app.command("du")
+def cache_du(cache: Path = CACHE_OPT) -> None:
+    """Bytes per stage."""
+    from storage import StageCache
+
+    totals: dict = {}
+    for row in StageCache(cache).entries():
+        n, b = totals.get(row["stage"], (0, 0))
+        totals[row["stage"]] = (n + 1, b + row["bytes"])
+    for stage, (n, b) in sorted(totals.items()):
+        typer.echo(f"{stage:14s} {n:5d} entries {b / 1e6:10.2f} MB")
+    typer.echo(f"{'total':14s} {sum(n for n, _ in totals.values()):5d} entries "
+               f"{sum(b for _, b in totals.values()) / 1e6:10.2f} MB")
+
+
+@cache_app.command("verify")
+def cache_verify(cache: Path = CACHE_OPT, delete: bool = typer.Option(False, help="delete corrupt entries")) -> None:
+    """Check every entry's checksums; exit 1 if any is corrupt."""
+    from storage import StageCache
+
+    store = StageCache(cache)
+    bad = [r for r in store.entries() if not store.verify(r["stage"], r["key"])]
+    for r in bad:
+        typer.echo(f"CORRUPT {r['stage']}/{r['key']}", err=True)
+        if delete:
+            store.delete(r["stage"], r["key"])
+    typer.echo(f"{len(bad)} corrupt of {len(store.entries()) + (len(bad) if delete else 0)} entries")
+    raise typer.Exit(1 if bad else 0)
+
+
+@cache_app.command("gc")
+def cache_gc(
+    paths: list[Path] = typer.Argument(None, help="the videos whose current entries to keep"),
+    letsdance: Path = typer.Option(None, help="a Let's Dance root whose current entries to keep"),
+    out: Path = typer.Option(Path("outputs/annotate"), help="output root used by those runs"),
+    config: Path = typer.Option(None, help="AnnotateConfig JSON of the runs to keep (default config if absent)"),
+    cache: Path = CACHE_OPT,
+    dry_run: bool = typer.Option(False, help="only list what would go"),
+) -> None:
+    """Delete every entry that the current config does not reference for these inputs."""
+    import json
+
+    from .annotate import AnnotateConfig
+    from .sources import discover_inputs, discover_letsdance
+    from storage import StageCache
+    from tasks.plan import plan_keys
+
+    cfg = AnnotateConfig(**(json.loads(config.read_text()) if config else {}))
+    sources = discover_inputs([str(p) for p in paths or []]) + (discover_letsdance(letsdance)[0] if letsdance else [])
+    keep = {(stage, key) for s in sources for stage, key in plan_keys(s, cfg, out).items()}
+    store = StageCache(cache)
+    doomed = [(r["stage"], r["key"]) for r in store.entries() if (r["stage"], r["key"]) not in keep]
+    if not dry_run:
+        store.gc(keep)
+    for stage, key in doomed:
+        typer.echo(f"{'would delete' if dry_run else 'deleted'} {stage}/{key}")
+    typer.echo(f"{'would keep' if dry_run else 'kept'} {len(keep & {(r['stage'], r['key']) for r in store.entries()})} entries")
+
+
 if __name__ == "__main__":
     app()

@@ -37,6 +37,9 @@ def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | 
               compute: Callable[[StageCache], tuple[dict, dict]], force: bool = False) -> StageRef:
     """Return the committed entry for (stage, version, config, inputs), computing it if needed.
 
+    ``config`` and ``inputs`` come from :func:`tasks.plan.stage_config` and
+    :func:`tasks.plan.stage_inputs`, so that planned and computed keys agree.
+
     ``compute(cache)`` returns (arrays, attrs); it is called only on a miss (or when forced),
     and a corrupt committed entry counts as a miss (it is deleted and recomputed).
     """

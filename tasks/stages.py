@@ -14,14 +14,23 @@ from anthrotap.mesh_recovery import mesh_arrays, meshes_from_arrays, recover_mes
 from anthrotap.metrics import trajectory_complexity, trajectory_diversity
 from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
 from anthrotap.sources import VideoSource
-from anthrotap.video import DecodeConfig, content_hash, read_frames
+from anthrotap.video import DecodeConfig, read_frames
 
+from .plan import stage_config, stage_inputs
 from .refs import StageRef
 from .runner import open_input, run_stage
 
 __all__ = ["decode", "mesh_recovery", "projection", "visibility", "optical_flow", "filtering", "metrics", "export"]
 
 _TASK = dict(cache_policy=NO_CACHE, retries=0)
+
+
+def _keys(stage: str, refs: dict, config: AnnotateConfig) -> dict:
+    return stage_inputs(stage, {name: ref.key for name, ref in refs.items()}, config, None)
+
+
+def _run(cache_root, stage, config: AnnotateConfig, refs: dict, compute, force) -> StageRef:
+    return run_stage(cache_root, stage, stage_config(stage, config), _keys(stage, refs, config), compute, force)
 
 
 def _frames(cache, ref: StageRef):
@@ -41,27 +50,25 @@ def _nanmedian(a) -> float | None:
 
 @task(name="decode", **_TASK)
 def decode(cache_root: str, source: VideoSource, config: DecodeConfig, force: bool = False) -> StageRef:
-    digest = content_hash(source.decode_input)  # the root key: what the video is, not where
-
     def compute(cache):
         frames, fps = read_frames(source.decode_input, config)
         return {"frames": frames}, {"fps": source.fps or fps, "source": source.name}
 
-    return run_stage(cache_root, "decode", {"decode": config, "fps": source.fps}, {"content": digest}, compute, force)
+    # the root key is the content hash: what the video is, not where it lies
+    cfg = AnnotateConfig(decode=config)
+    return run_stage(cache_root, "decode", stage_config("decode", cfg, source), stage_inputs("decode", {}, cfg, source),
+                     compute, force)
 
 
 @task(name="mesh_recovery", **_TASK)
 def mesh_recovery(cache_root: str, decoded: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
     rec = config.mesh_recovery
-    inputs = {"decode": decoded}
-    if rec.backend == "precomputed" and rec.precomputed_path is not None:
-        inputs["precomputed"] = content_hash(rec.precomputed_path)
 
     def compute(cache):
         frames, fps = _frames(cache, decoded)
         return mesh_arrays(recover_meshes(frames, fps, rec))
 
-    return run_stage(cache_root, "mesh_recovery", rec, inputs, compute, force)
+    return _run(cache_root, "mesh_recovery", config, {"decode": decoded}, compute, force)
 
 
 @task(name="projection", **_TASK)
@@ -78,7 +85,7 @@ def projection(cache_root: str, meshes: StageRef, config: AnnotateConfig, force:
         return {"tracks": p.tracks, "tracked": p.tracked, "in_view": p.in_view, "person": p.person,
                 "vertex": p.vertex, "vertex_ids": ids}, {}
 
-    return run_stage(cache_root, "projection", config.tracks, {"mesh_recovery": meshes}, compute, force)
+    return _run(cache_root, "projection", config, {"mesh_recovery": meshes}, compute, force)
 
 
 @task(name="visibility", **_TASK)
@@ -90,8 +97,7 @@ def visibility(cache_root: str, meshes: StageRef, projected: StageRef, config: A
         vis = visibility_sequence(m.vertices, m.tracked, m.faces, p.array("vertex_ids"), config.visibility)
         return {"visible": vis & p.array("in_view")}, {}
 
-    return run_stage(cache_root, "visibility", config.visibility, {"mesh_recovery": meshes, "projection": projected},
-                     compute, force)
+    return _run(cache_root, "visibility", config, {"mesh_recovery": meshes, "projection": projected}, compute, force)
 
 
 @task(name="flow", **_TASK)
@@ -102,7 +108,7 @@ def optical_flow(cache_root: str, decoded: StageRef, config: AnnotateConfig, for
         # half precision: 0.01 px steps below 16 px, far under the flow's own error (see docs)
         return {"forward": fwd.astype(np.float16), "backward": bwd.astype(np.float16)}, {}
 
-    return run_stage(cache_root, "flow", config.flow, {"decode": decoded}, compute, force)
+    return _run(cache_root, "flow", config, {"decode": decoded}, compute, force)
 
 
 @task(name="filtering", **_TASK)
@@ -117,8 +123,8 @@ def filtering(cache_root: str, projected: StageRef, visible: StageRef, flows: St
         return {"reliable": result.reliable, "erroneous": result.erroneous, "ratio": result.ratio,
                 "keep": result.keep, "valid_transition": result.valid_transition, "label_visible": label}, {}
 
-    return run_stage(cache_root, "filtering", config.filtering,
-                     {"projection": projected, "visibility": visible, "flow": flows}, compute, force)
+    return _run(cache_root, "filtering", config, {"projection": projected, "visibility": visible, "flow": flows},
+                compute, force)
 
 
 @task(name="metrics", **_TASK)
@@ -140,8 +146,8 @@ def metrics(cache_root: str, decoded: StageRef, meshes: StageRef, projected: Sta
                  "body_model": m.attrs["body_model"]}
         return {}, attrs
 
-    return run_stage(cache_root, "metrics", {}, {"decode": decoded, "mesh_recovery": meshes, "projection": projected,
-                                                 "filtering": filtered}, compute, force)
+    return _run(cache_root, "metrics", AnnotateConfig(), {"decode": decoded, "mesh_recovery": meshes,
+                                                       "projection": projected, "filtering": filtered}, compute, force)
 
 
 @task(name="export", **_TASK)
@@ -168,9 +174,9 @@ def export(cache_root: str, source: VideoSource, output_root: str, decoded: Stag
         return {}, {"outputs": outputs, "name": name}
 
     # the output folder is part of the key: exporting elsewhere writes the files there
-    args = ("export", {"export": config.export, "output_root": str(Path(output_root).resolve())},
-            {"decode": decoded, "mesh_recovery": meshes, "projection": projected, "filtering": filtered,
-             "metrics": measured}, compute)
+    refs = {"decode": decoded, "mesh_recovery": meshes, "projection": projected, "filtering": filtered,
+            "metrics": measured}
+    args = ("export", stage_config("export", config, source, output_root), _keys("export", refs, config), compute)
     ref = run_stage(cache_root, *args, force=force)
     if ref.hit:  # the entry says it was written; if files were removed since, write them again
         from storage import StageCache

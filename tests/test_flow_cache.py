@@ -87,10 +87,23 @@ def test_tampered_entry_is_recomputed(server, clip, tmp_path):
     chunk = next(f for f in (cache.path("mesh_recovery", mesh["key"]) / "param_transl").rglob("*")
                  if f.is_file() and f.name != "zarr.json")
     chunk.write_bytes(b"garbage")
+    cli = [sys.executable, "-m", "anthrotap.cli", "cache"]
+    verify = subprocess.run(cli + ["verify", "--cache", params.cache_root], capture_output=True, text=True)
+    assert verify.returncode == 1 and f"mesh_recovery/{mesh['key']}" in verify.stderr
     again = annotate(params)
     hits = _hits(again)
     assert hits["decode"] and hits["flow"] and not hits["mesh_recovery"]
     assert cache.verify("mesh_recovery", mesh["key"])  # the same key, committed again
+    assert subprocess.run(cli + ["verify", "--cache", params.cache_root]).returncode == 0
+    # gc keeps exactly what the current config references for this input
+    cache.put("filtering", "0" * 64, {"x": np.zeros(2)})  # an entry of an older configuration
+    config = tmp_path / "config.json"
+    config.write_text(params.config.model_dump_json())
+    gc = subprocess.run(cli + ["gc", str(clip), "--out", params.output_root, "--config", str(config), "--cache",
+                               params.cache_root], capture_output=True, text=True)
+    assert gc.returncode == 0, gc.stderr
+    left = [(r["stage"], r["key"]) for r in cache.entries()]
+    assert len(left) == 8 and ("filtering", "0" * 64) not in left
 
 
 def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path):
