@@ -156,6 +156,10 @@ def save_tapvid_pickle(path, entries: dict) -> Path:
     return Path(path)
 
 
+#: Track overlays cycle through this many colours (tracks of one colour are drawn in one call).
+OVERLAY_PALETTE = 24
+
+
 def _colours(n: int) -> np.ndarray:
     if n == 0:
         return np.zeros((0, 3), np.uint8)
@@ -168,20 +172,26 @@ def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.
     """Draw track trails up to frame ``t``: filled dots where visible, rings where occluded.
 
     frame : (H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool (NaN positions skipped).
+    Tracks of one colour are drawn in one OpenCV call (polylines for trails).
     """
     out = frame.copy()
     radius = max(1, round(max(frame.shape[:2]) / 320))
     t0 = max(0, t - trail)
-    for i in range(len(tracks)):  # OpenCV draws one primitive per call
-        colour = tuple(int(c) for c in colours[i])
-        for s in range(t0, t):
-            a, b = tracks[i, s], tracks[i, s + 1]
-            if visible[i, s] and visible[i, s + 1] and np.isfinite(a).all() and np.isfinite(b).all():
-                cv2.line(out, (round(a[0]), round(a[1])), (round(b[0]), round(b[1])), colour, 1, cv2.LINE_AA)
-        p = tracks[i, t]
-        if np.isfinite(p).all():
-            centre = (round(p[0]), round(p[1]))
-            cv2.circle(out, centre, radius, colour, -1 if visible[i, t] else 1, cv2.LINE_AA)
+    seg_a, seg_b = tracks[:, t0:t], tracks[:, t0 + 1:t + 1]  # (N, S, 2)
+    seg_ok = visible[:, t0:t] & visible[:, t0 + 1:t + 1] & np.isfinite(seg_a).all(-1) & np.isfinite(seg_b).all(-1)
+    point = tracks[:, t]
+    point_ok = np.isfinite(point).all(-1)
+    keys = np.unique(colours, axis=0) if len(colours) else colours
+    for colour in keys:
+        members = np.flatnonzero((colours == colour).all(-1))
+        c = tuple(int(v) for v in colour)
+        i, s = np.nonzero(seg_ok[members])
+        if len(i):
+            lines = np.stack([seg_a[members][i, s], seg_b[members][i, s]], 1).round().astype(np.int32)
+            cv2.polylines(out, list(lines), False, c, 1, cv2.LINE_AA)
+        for n in members[point_ok[members]]:
+            p = point[n]
+            cv2.circle(out, (round(p[0]), round(p[1])), radius, c, -1 if visible[n, t] else 1, cv2.LINE_AA)
     return out
 
 
@@ -199,7 +209,7 @@ def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: i
     if N > max_tracks:
         pick = np.sort(np.random.default_rng(seed).choice(N, max_tracks, replace=False))
         tracks, visible = tracks[pick], visible[pick]
-    colours = _colours(len(tracks))
+    colours = _colours(OVERLAY_PALETTE)[np.arange(len(tracks)) % OVERLAY_PALETTE]  # few colours: one draw call each
     overlay = (draw_overlay(frames[t], tracks, visible, t, colours, trail) for t in range(dims["T"]))
     return _write_frames(path, overlay, (dims["W"], dims["H"]), fps)
 

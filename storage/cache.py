@@ -6,12 +6,14 @@ key on any machine. An entry is a Zarr group ``<root>/entries/<stage>/<key>.zarr
 arrays and JSON attributes.
 
 Commit protocol (a reader never sees a partial entry): write the group under
-``<root>/staging/<stage>-<key>-<uuid>.zarr``, compute a SHA-256 per array, write the ``complete``
-marker with the checksums, then rename the directory into place (atomic within one file
-system). If the destination already exists (another writer of the same key won), the staging
-copy is discarded: equal keys mean equal contents. Stale staging directories left by a crash are
-removed at start (:meth:`StageCache.clean_staging`: the writer's host and pid are in the name). Floats use NaN as the fill value, so a
-chunk missing after a crash reads as NaN and fails verification instead of passing as zeros.
+``<root>/staging/<stage>-<key>-<host>-<pid>-<uuid>.zarr``, compute a SHA-256 per stored file
+(chunks and array metadata), write the ``complete`` marker with those checksums, then rename the
+directory into place (atomic within one file system). If the destination already exists
+(another writer of the same key won), the staging copy is discarded: equal keys mean equal
+contents. Staging directories left by a crash are removed at start
+(:meth:`StageCache.clean_staging`: a writer's host and pid are in the name). Floats use NaN as
+the fill value, so a chunk missing after a crash reads as NaN (and fails verification) instead
+of passing as zeros. Verification hashes the stored files, so it never decompresses.
 
 Chunking: arrays whose first axis is time are chunked per frame (or a few frames), everything
 else in one chunk; Blosc zstd with byte shuffle (flow fields dominate the bytes; they are stored
@@ -63,6 +65,26 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _file_stats(group_dir: Path, files) -> dict[str, list[int]]:
+    stats = {}
+    for rel in files:
+        st = (group_dir / rel).stat()
+        stats[rel] = [st.st_size, st.st_mtime_ns]
+    return stats
+
+
+def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
+    if not stats or set(stats) != set(files):
+        return False
+    present = {f.relative_to(group_dir).as_posix() for f in group_dir.rglob("*") if f.is_file()} - {"zarr.json"}
+    if present != set(stats):
+        return False
+    try:
+        return all(list(_file_stats(group_dir, [rel]).values())[0] == list(v) for rel, v in stats.items())
+    except FileNotFoundError:
+        return False
+
+
 class CorruptEntry(Exception):
     """A committed entry failed verification (missing marker, checksum mismatch, unreadable)."""
 
@@ -80,11 +102,20 @@ def stage_key(stage: str, version: str | int, config, inputs: dict[str, str] | l
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def _checksum(array: np.ndarray) -> str:
-    a = np.ascontiguousarray(array)
-    h = hashlib.sha256(str(a.dtype).encode() + str(a.shape).encode())
-    h.update(a.view(np.uint8).reshape(-1) if a.size else b"")
-    return h.hexdigest()
+def _file_checksums(group_dir: Path) -> dict[str, str]:
+    """SHA-256 of every stored file (chunks and array metadata) but the group's own metadata,
+    which holds the marker (its data attributes are checked separately). Hashing the compressed
+    files is cheaper than decompressing, and catches truncated, edited, missing or extra chunks."""
+    sums = {}
+    for file in sorted(group_dir.rglob("*")):
+        rel = file.relative_to(group_dir).as_posix()
+        if file.is_file() and rel != "zarr.json":
+            h = hashlib.sha256()
+            with open(file, "rb") as fh:
+                while block := fh.read(1 << 22):
+                    h.update(block)
+            sums[rel] = h.hexdigest()
+    return sums
 
 
 def _chunks(shape: tuple, dtype: np.dtype, target_bytes: int = 4 << 20) -> tuple:
@@ -160,8 +191,12 @@ class StageCache:
         except Exception:
             return False
 
-    def open(self, stage: str, key: str, verify: bool = False) -> CacheEntry:
-        """Open a committed entry; raises KeyError if absent, CorruptEntry if broken."""
+    def open(self, stage: str, key: str, verify: bool = False, full: bool = False) -> CacheEntry:
+        """Open a committed entry; raises KeyError if absent, CorruptEntry if broken.
+
+        ``verify``: check the stored files against the commit's checksums; files whose size and
+        modification time are unchanged are trusted unless ``full`` (``anthrotap cache verify``).
+        """
         path = self.path(stage, key)
         if not path.is_dir():
             raise KeyError(f"{stage}/{key}")
@@ -174,27 +209,26 @@ class StageCache:
             raise CorruptEntry(f"{path}: no completion marker")
         entry = CacheEntry(stage, key, path, group)
         if verify:
-            self._verify(entry, marker)
+            self._verify(entry, marker, full)
         return entry
 
-    def _verify(self, entry: CacheEntry, marker: dict) -> None:
-        sums = marker.get("checksums", {})
-        names = set(entry.group.array_keys())
-        if names != set(sums):
-            raise CorruptEntry(f"{entry.path}: arrays {sorted(names)} differ from the recorded {sorted(sums)}")
-        for name, expected in sums.items():
-            try:
-                got = _checksum(entry.group[name][...])
-            except Exception as exc:
-                raise CorruptEntry(f"{entry.path}: array {name!r} unreadable ({exc})") from exc
-            if got != expected:
-                raise CorruptEntry(f"{entry.path}: array {name!r} checksum mismatch")
+    def _verify(self, entry: CacheEntry, marker: dict, full: bool = False) -> None:
+        expected = marker.get("files", {})
+        if not full and _stats_match(entry.path, marker.get("stats", {}), expected):
+            return  # untouched since the commit: same files, sizes and modification times
+        got = _file_checksums(entry.path)
+        if set(got) != set(expected):
+            missing, extra = sorted(set(expected) - set(got)), sorted(set(got) - set(expected))
+            raise CorruptEntry(f"{entry.path}: files differ from the commit (missing {missing[:3]}, extra {extra[:3]})")
+        for rel, digest in expected.items():
+            if got[rel] != digest:
+                raise CorruptEntry(f"{entry.path}: {rel} changed after commit (checksum mismatch)")
         if marker.get("attrs_checksum") != hashlib.sha256(canonical_json(entry.attrs).encode()).hexdigest():
             raise CorruptEntry(f"{entry.path}: attributes changed after commit")
 
-    def verify(self, stage: str, key: str) -> bool:
+    def verify(self, stage: str, key: str, full: bool = True) -> bool:
         try:
-            self.open(stage, key, verify=True)
+            self.open(stage, key, verify=True, full=full)
             return True
         except (KeyError, CorruptEntry):
             return False
@@ -224,7 +258,6 @@ class StageCache:
         staging = self.staging_dir / f"{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.zarr"
         try:
             group = zarr.open_group(str(staging), mode="w")
-            sums = {}
             for name, value in arrays.items():
                 fill = np.nan if value.dtype.kind == "f" else 0
                 chunk = (chunks or {}).get(name) or _chunks(value.shape, value.dtype)
@@ -232,9 +265,10 @@ class StageCache:
                                          fill_value=fill, compressors=[_COMPRESSOR])
                 if value.size:
                     arr[...] = value
-                sums[name] = _checksum(value)
             group.attrs["data"] = attrs
-            group.attrs[_MARKER] = {"checksums": sums, "stage": stage, "key": key, "written": time.time(),
+            files = _file_checksums(staging)
+            group.attrs[_MARKER] = {"files": files, "stats": _file_stats(staging, files), "stage": stage, "key": key,
+                                    "written": time.time(),
                                     "attrs_checksum": hashlib.sha256(canonical_json(attrs).encode()).hexdigest()}
             final = self.path(stage, key)
             final.parent.mkdir(parents=True, exist_ok=True)

@@ -43,6 +43,23 @@ def _meshes(cache, ref: StageRef, config: AnnotateConfig):
     return meshes_from_arrays(entry.arrays(), entry.attrs, smpl_model_path=config.mesh_recovery.smpl_model_path)
 
 
+def _written_from(path, key: str) -> bool:
+    """True if ``path`` exists and its ``.key`` sidecar names ``key`` (the entries it was made from)."""
+    from pathlib import Path
+
+    side = Path(str(path) + ".key")
+    return Path(path).is_file() and side.is_file() and side.read_text() == key
+
+
+def _mark_written(path, key: str) -> None:
+    from pathlib import Path
+
+    side = Path(str(path) + ".key")
+    tmp = side.with_name(side.name + ".part")
+    tmp.write_text(key)
+    tmp.replace(side)
+
+
 def _nanmedian(a) -> float | None:
     a = np.asarray(a, float)
     return float(np.nanmedian(a)) if np.isfinite(a).any() else None
@@ -117,8 +134,8 @@ def filtering(cache_root: str, projected: StageRef, visible: StageRef, flows: St
     def compute(cache):
         p, v, f = (open_input(cache, r) for r in (projected, visible, flows))
         vis = v.array("visible")
-        result = filter_tracks(p.array("tracks"), p.array("tracked"), vis, f.array("forward").astype(np.float32),
-                               f.array("backward").astype(np.float32), config.filtering)
+        result = filter_tracks(p.array("tracks"), p.array("tracked"), vis, f.array("forward"),  # float16 as stored
+                               f.array("backward"), config.filtering)
         label = training_visibility(result, p.array("tracked"), vis)
         return {"reliable": result.reliable, "erroneous": result.erroneous, "ratio": result.ratio,
                 "keep": result.keep, "valid_transition": result.valid_transition, "label_visible": label}, {}
@@ -158,19 +175,30 @@ def export(cache_root: str, source: VideoSource, output_root: str, decoded: Stag
 
     name = safe_name(source.name.replace("/", "__"))
 
+    out = Path(output_root)
+    video_rel = f"videos/{name}.mp4"
+    mesh_video = out / "meshes" / f"{name}.mp4"
+
     def compute(cache):
         frames, fps = _frames(cache, decoded)
         p, f = open_input(cache, projected), open_input(cache, filtered)
+        # the video and the mesh overlay depend on decode / mesh recovery only: a filter-only
+        # re-run keeps them when their sidecar says they came from the same entries
+        reuse_video = _written_from(out / video_rel, decoded.key)
         outputs = export_video_labels(output_root, name, frames, fps, p.array("tracks"), f.array("label_visible"),
-                                      config.export)
-        m = _meshes(cache, meshes, config)
-        if m.n_people:
-            from anthrotap.camera import project
+                                      config.export, video_relpath=video_rel if reuse_video else None)
+        _mark_written(out / video_rel, decoded.key)
+        m_entry = open_input(cache, meshes)
+        if m_entry.array("tracked").any():
+            if not _written_from(mesh_video, meshes.key + decoded.key):
+                from anthrotap.camera import project
 
-            pick = np.linspace(0, m.vertices.shape[2] - 1, min(1500, m.vertices.shape[2])).astype(np.int64)
-            pts, _ = project(m.vertices[:, :, pick], m.intrinsics)
-            outputs["mesh_overlay"] = str(write_mesh_overlay_video(Path(output_root) / "meshes" / f"{name}.mp4",
-                                                                    frames, pts, m.tracked, fps))
+                m = _meshes(cache, meshes, config)
+                pick = np.linspace(0, m.vertices.shape[2] - 1, min(1500, m.vertices.shape[2])).astype(np.int64)
+                pts, _ = project(m.vertices[:, :, pick], m.intrinsics)
+                write_mesh_overlay_video(mesh_video, frames, pts, m.tracked, fps)
+                _mark_written(mesh_video, meshes.key + decoded.key)
+            outputs["mesh_overlay"] = str(mesh_video)
         return {}, {"outputs": outputs, "name": name}
 
     # the output folder is part of the key: exporting elsewhere writes the files there

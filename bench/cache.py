@@ -1,0 +1,118 @@
+"""Cache benchmark: wall time of a cold run, a fully cached run and a filter-only re-run of the
+annotate flow (real Prefect server, Zarr cache on disk), as ratios measured in one run; bytes per
+video frame per stage; and what storing flow in float16 changes in the filter's decisions.
+
+Target: the filter-only re-run costs under 5% of the cold run.
+
+    .venv/bin/python bench/cache.py [--frames 90] [--repeats 3] [--json out.json]
+"""
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def float16_flow_agreement(frames) -> dict:
+    """Filter decisions with float32 flow vs the float16 copy the cache stores (synthetic tracks
+    from the flow itself, so that most transitions are near the thresholds' decision range)."""
+    from anthrotap.filtering import filter_tracks
+    from anthrotap.flow import compute_flows
+
+    fwd, bwd = compute_flows(frames)
+    T, H, W = frames.shape[0], frames.shape[1], frames.shape[2]
+    rng = np.random.default_rng(0)
+    N = 2000
+    x = np.empty((N, T, 2), np.float32)
+    x[:, 0] = rng.uniform([0, 0], [W - 1, H - 1], (N, 2))
+    from anthrotap.sampling import bilinear_sample
+
+    for t in range(T - 1):  # follow the flow, plus noise so that some transitions are erroneous
+        step, _ = bilinear_sample(fwd[t], x[:, t])
+        x[:, t + 1] = x[:, t] + step + rng.normal(0, 0.6, (N, 2))
+    tracked = np.ones((N, T), bool)
+    a = filter_tracks(x, tracked, tracked, fwd, bwd)
+    b = filter_tracks(x, tracked, tracked, fwd.astype(np.float16).astype(np.float32),
+                      bwd.astype(np.float16).astype(np.float32))
+    return {"transitions_same": float((a.valid_transition == b.valid_transition).mean()),
+            "tracks_kept_same": float((a.keep == b.keep).mean()),
+            "max_abs_flow_error_px": float(max(np.abs(fwd - fwd.astype(np.float16)).max(),
+                                               np.abs(bwd - bwd.astype(np.float16)).max()))}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=90)
+    parser.add_argument("--repeats", type=int, default=3, help="cached and filter-only runs are repeated (medians)")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    from prefect.testing.utilities import prefect_test_harness
+
+    from anthrotap.annotate import AnnotateConfig
+    from anthrotap.filtering import FilterParams
+    from anthrotap.video import DecodeConfig, read_frames
+    from flows.annotate import AnnotateParameters, annotate
+    from storage import StageCache
+
+    work = Path(tempfile.mkdtemp(prefix="anthrotap-bench-cache-"))
+    video = ROOT / "data" / "samples" / "sports2d_demo.mp4"
+    config = AnnotateConfig(decode=DecodeConfig(max_side=640, max_frames=args.frames))
+    params = AnnotateParameters(inputs=[str(video)], output_root=str(work / "out"), cache_root=str(work / "cache"),
+                                config=config)
+    figures: dict = {}
+    try:
+        with prefect_test_harness(server_startup_timeout=120):
+            annotate(AnnotateParameters(inputs=[str(video)], output_root=str(work / "warm"),
+                                        cache_root=str(work / "warm_cache"),
+                                        config=AnnotateConfig(decode=DecodeConfig(max_side=64, max_frames=3))))  # imports, models
+            t0 = time.perf_counter()
+            cold = annotate(params)
+            cold_s = time.perf_counter() - t0
+            cached, filter_only = [], []
+            for i in range(args.repeats):
+                t0 = time.perf_counter()
+                warm = annotate(params)
+                cached.append(time.perf_counter() - t0)
+                assert all(warm["videos"][0]["cache_hit"].values())
+                retuned = params.model_copy(update={"config": config.model_copy(
+                    update={"filtering": FilterParams(tau_dist=1.5 + 0.25 * i)})})
+                t0 = time.perf_counter()
+                again = annotate(retuned)
+                filter_only.append(time.perf_counter() - t0)
+                hits = again["videos"][0]["cache_hit"]
+                assert hits["mesh_recovery"] and hits["flow"] and not hits["filtering"]
+        T = cold["videos"][0]["frames"]
+        per_stage: dict = {}
+        for row in StageCache(params.cache_root).entries():
+            per_stage.setdefault(row["stage"], []).append(row["bytes"])
+        figures = {
+            "frames": T, "cold_s": round(cold_s, 2), "cached_s_median": round(float(np.median(cached)), 2),
+            "filter_only_s_median": round(float(np.median(filter_only)), 2),
+            "cached_over_cold": round(float(np.median(cached)) / cold_s, 4),
+            "filter_only_over_cold": round(float(np.median(filter_only)) / cold_s, 4),
+            "cold_stage_seconds": cold["videos"][0]["seconds"],
+            "filter_only_stage_seconds": again["videos"][0]["seconds"],
+            "bytes_per_frame_per_stage": {s: round(float(np.median(b)) / T) for s, b in sorted(per_stage.items())},
+        }
+        frames, _ = read_frames(video, DecodeConfig(max_side=640, max_frames=min(args.frames, 40)))
+        figures["float16_flow"] = float16_flow_agreement(frames)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(figures, indent=1))
+    ok = figures["filter_only_over_cold"] < 0.05
+    print(f"filter-only re-run / cold = {figures['filter_only_over_cold']:.3f} (target < 0.05: {'met' if ok else 'NOT met'})")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=1))
+
+
+if __name__ == "__main__":
+    main()
