@@ -35,7 +35,8 @@ class AnnotateParameters(BaseModel):
     output_root: str = "outputs/letsdance"
     cache_root: str = ".cache/stages"
     config: AnnotateConfig = AnnotateConfig()
-    concurrency: int = Field(2, ge=1, le=16, description="stage tasks of one video run in parallel up to this")
+    concurrency: int = Field(2, ge=1, le=16, description="stage tasks of one video run in parallel up to this "
+                                                         "(flow beside mesh recovery)")
     force: list[str] = Field(default_factory=list, description=f"stages to recompute even if cached: {STAGES}")
     max_videos: int | None = Field(None, ge=1, description="only the first videos (sorted by name)")
 
@@ -94,7 +95,8 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
     rows, failures = [], []
     start = time.perf_counter()
     for i, source in enumerate(sources):
-        state = annotate_one(source, params, return_state=True)
+        per_video = annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=params.concurrency))
+        state = per_video(source, params, return_state=True)
         if state.is_completed():
             rows.append(state.result())
         else:
