@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 
-__all__ = ["FlowConfig", "compute_flows", "flow_pair"]
+__all__ = ["FlowConfig", "compute_flows", "flow_pair", "quantise_flow", "FLOW_STORAGE_STEP"]
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -72,3 +72,16 @@ def compute_flows(frames, config: FlowConfig | None = None) -> tuple[np.ndarray,
         fwd[t], bwd[t] = flow_pair(dis, previous, current)
         previous = current
     return fwd, bwd
+
+
+#: Flow is stored at this resolution (pixels): far below DIS's own error (~0.2-0.4 px EPE).
+FLOW_STORAGE_STEP = 1.0 / 64.0
+
+
+def quantise_flow(flow, step: float = FLOW_STORAGE_STEP) -> np.ndarray:
+    """Round flow to multiples of ``step`` px and store as float16 (error <= step / 2 below 32 px,
+    float16 spacing above). The zeroed low mantissa bits make it compress ~10x instead of ~1.2x.
+
+    flow : (..., 2) float -> same shape float16
+    """
+    return (np.round(np.asarray(flow, np.float32) / step) * step).astype(np.float16)

@@ -1,6 +1,7 @@
 """Cache benchmark: wall time of a cold run, a fully cached run and a filter-only re-run of the
 annotate flow (real Prefect server, Zarr cache on disk), as ratios measured in one run; bytes per
-video frame per stage; and what storing flow in float16 changes in the filter's decisions.
+video frame per stage; and what storing flow quantised (float16, 1/64 px) changes in the
+filter's decisions.
 
 Target: the filter-only re-run costs under 5% of the cold run.
 
@@ -20,11 +21,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def float16_flow_agreement(frames) -> dict:
-    """Filter decisions with float32 flow vs the float16 copy the cache stores (synthetic tracks
-    from the flow itself, so that most transitions are near the thresholds' decision range)."""
+def stored_flow_agreement(frames) -> dict:
+    """Filter decisions with float32 flow vs the quantised float16 copy the cache stores (tracks
+    that follow the flow with noise, so that many transitions lie near the thresholds)."""
     from anthrotap.filtering import filter_tracks
-    from anthrotap.flow import compute_flows
+    from anthrotap.flow import compute_flows, quantise_flow
 
     fwd, bwd = compute_flows(frames)
     T, H, W = frames.shape[0], frames.shape[1], frames.shape[2]
@@ -39,12 +40,12 @@ def float16_flow_agreement(frames) -> dict:
         x[:, t + 1] = x[:, t] + step + rng.normal(0, 0.6, (N, 2))
     tracked = np.ones((N, T), bool)
     a = filter_tracks(x, tracked, tracked, fwd, bwd)
-    b = filter_tracks(x, tracked, tracked, fwd.astype(np.float16).astype(np.float32),
-                      bwd.astype(np.float16).astype(np.float32))
+    qf, qb = quantise_flow(fwd), quantise_flow(bwd)
+    b = filter_tracks(x, tracked, tracked, qf, qb)
     return {"transitions_same": float((a.valid_transition == b.valid_transition).mean()),
+            "erroneous_flags_same": float((a.erroneous == b.erroneous).mean()),
             "tracks_kept_same": float((a.keep == b.keep).mean()),
-            "max_abs_flow_error_px": float(max(np.abs(fwd - fwd.astype(np.float16)).max(),
-                                               np.abs(bwd - bwd.astype(np.float16)).max()))}
+            "max_abs_flow_error_px": float(max(np.abs(fwd - qf).max(), np.abs(bwd - qb).max()))}
 
 
 def main():
@@ -104,7 +105,7 @@ def main():
             "bytes_per_frame_per_stage": {s: round(float(np.median(b)) / T) for s, b in sorted(per_stage.items())},
         }
         frames, _ = read_frames(video, DecodeConfig(max_side=640, max_frames=min(args.frames, 40)))
-        figures["float16_flow"] = float16_flow_agreement(frames)
+        figures["stored_flow"] = stored_flow_agreement(frames)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(figures, indent=1))

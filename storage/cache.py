@@ -16,8 +16,8 @@ the fill value, so a chunk missing after a crash reads as NaN (and fails verific
 of passing as zeros. Verification hashes the stored files, so it never decompresses.
 
 Chunking: arrays whose first axis is time are chunked per frame (or a few frames), everything
-else in one chunk; Blosc zstd with byte shuffle (flow fields dominate the bytes; they are stored
-as float16 by the flow task).
+else in one chunk; Blosc zstd level 3 with bit shuffle (flow fields dominate the bytes; the flow
+task stores them as float16 rounded to 1/64 px, which compresses ~10x).
 
 The root is a local directory. Object stores (fsspec URLs) would replace the rename by
 "write the marker last" and are left for the scale-out issue.
@@ -41,7 +41,7 @@ from zarr.codecs import BloscCodec
 __all__ = ["stage_key", "StageCache", "CacheEntry", "CorruptEntry", "canonical_json"]
 
 _MARKER = "anthrotap_complete"
-_COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+_COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
 
 
 _HOST = socket.gethostname().replace("-", "_")

@@ -31,3 +31,13 @@ def test_pairs_count_and_gray_input():
 def test_rejects_float_frames():
     with pytest.raises(ValueError, match="uint8"):
         compute_flows(np.zeros((2, 8, 8, 3), np.float32))
+
+
+def test_stored_flow_is_quantised_to_a_64th_of_a_pixel():
+    from anthrotap.flow import FLOW_STORAGE_STEP, quantise_flow
+
+    flow = np.random.default_rng(0).uniform(-30, 30, (4, 8, 8, 2)).astype(np.float32)
+    q = quantise_flow(flow)
+    assert q.dtype == np.float16
+    assert np.abs(q.astype(np.float32) - flow).max() <= FLOW_STORAGE_STEP / 2 + 1e-6
+    np.testing.assert_array_equal(q.astype(np.float32) * 64, np.round(q.astype(np.float32) * 64))
