@@ -43,18 +43,20 @@ def flow_pair(dis, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, n
     return fwd, bwd
 
 
-def compute_flows(frames, config: FlowConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+def compute_flows(frames, config: FlowConfig | None = None, quantised: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Forward and backward DIS flow for every consecutive pair.
 
     Parameters
     ----------
     frames : (T, H, W, 3) uint8 RGB, or (T, H, W) uint8 gray
     config : FlowConfig, optional
+    quantised : return the storage form (:func:`quantise_flow`, float16) built pair by pair,
+        which needs a quarter of the float32 result's memory at peak
 
     Returns
     -------
-    flow_fwd : (T-1, H, W, 2) float32
-    flow_bwd : (T-1, H, W, 2) float32
+    flow_fwd : (T-1, H, W, 2) float32 (float16 if ``quantised``)
+    flow_bwd : (T-1, H, W, 2) float32 (float16 if ``quantised``)
     """
     config = config or FlowConfig()
     frames = np.asarray(frames)
@@ -64,12 +66,13 @@ def compute_flows(frames, config: FlowConfig | None = None) -> tuple[np.ndarray,
     if config.threads:
         cv2.setNumThreads(config.threads)
     dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
-    fwd = np.empty((max(T - 1, 0), H, W, 2), np.float32)
+    fwd = np.empty((max(T - 1, 0), H, W, 2), np.float16 if quantised else np.float32)
     bwd = np.empty_like(fwd)
     previous = _gray(frames[0]) if T else None
     for t in range(T - 1):  # each frame converted once and reused by its two pairs
         current = _gray(frames[t + 1])
-        fwd[t], bwd[t] = flow_pair(dis, previous, current)
+        f, b = flow_pair(dis, previous, current)
+        fwd[t], bwd[t] = (quantise_flow(f), quantise_flow(b)) if quantised else (f, b)
         previous = current
     return fwd, bwd
 

@@ -37,7 +37,7 @@ def run_one(kind: str, length: int) -> dict:
     from anthrotap.annotate import AnnotateConfig
     from anthrotap.body import load_body_model
     from anthrotap.filtering import filter_tracks, training_visibility
-    from anthrotap.flow import compute_flows, quantise_flow
+    from anthrotap.flow import compute_flows
     from anthrotap.mesh_recovery import mesh_arrays, recover_meshes
     from anthrotap.metrics import trajectory_complexity, trajectory_diversity
     from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
@@ -87,8 +87,8 @@ def run_one(kind: str, length: int) -> dict:
     vis = stage("visibility", lambda: visibility_sequence(meshes.vertices, meshes.tracked, meshes.faces, ids,
                                                           cfg.visibility) & proj.in_view,
                 length, "frames_per_s", lambda v: {"visible": v})
-    flows = stage("flow", lambda: compute_flows(frames, cfg.flow), length - 1, "pairs_per_s",
-                  lambda f: {"forward": quantise_flow(f[0]), "backward": quantise_flow(f[1])})
+    flows = stage("flow", lambda: compute_flows(frames, cfg.flow, quantised=True), length - 1, "pairs_per_s",
+                  lambda f: {"forward": f[0], "backward": f[1]})
     N = proj.tracks.shape[0]
     res = stage("filtering", lambda: filter_tracks(proj.tracks, proj.tracked, vis, flows[0], flows[1], cfg.filtering),
                 N * length, "points_per_s", lambda r: {"keep": r.keep, "valid": r.valid_transition})

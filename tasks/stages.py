@@ -9,7 +9,7 @@ from prefect.cache_policies import NO_CACHE
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.export import export_video_labels, safe_name, write_mesh_overlay_video
 from anthrotap.filtering import filter_tracks, training_visibility
-from anthrotap.flow import FLOW_STORAGE_STEP, compute_flows, quantise_flow
+from anthrotap.flow import FLOW_STORAGE_STEP, compute_flows
 from anthrotap.mesh_recovery import mesh_arrays, meshes_from_arrays, recover_meshes
 from anthrotap.metrics import trajectory_complexity, trajectory_diversity
 from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
@@ -121,9 +121,9 @@ def visibility(cache_root: str, meshes: StageRef, projected: StageRef, config: A
 def optical_flow(cache_root: str, decoded: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
     def compute(cache):
         frames, _ = _frames(cache, decoded)
-        fwd, bwd = compute_flows(frames, config.flow)
         # 1/64 px float16: far under the flow's own error, ~10x smaller on disk (docs/orchestration.md)
-        return {"forward": quantise_flow(fwd), "backward": quantise_flow(bwd)}, {"step_px": FLOW_STORAGE_STEP}
+        fwd, bwd = compute_flows(frames, config.flow, quantised=True)
+        return {"forward": fwd, "backward": bwd}, {"step_px": FLOW_STORAGE_STEP}
 
     return _run(cache_root, "flow", config, {"decode": decoded}, compute, force)
 

@@ -41,3 +41,16 @@ def test_stored_flow_is_quantised_to_a_64th_of_a_pixel():
     assert q.dtype == np.float16
     assert np.abs(q.astype(np.float32) - flow).max() <= FLOW_STORAGE_STEP / 2 + 1e-6
     np.testing.assert_array_equal(q.astype(np.float32) * 64, np.round(q.astype(np.float32) * 64))
+
+
+def test_quantised_flows_equal_quantising_the_float32_flows():
+    from anthrotap.flow import compute_flows, quantise_flow
+
+    rng = np.random.default_rng(1)
+    base = (rng.uniform(0, 255, (40, 60))).astype(np.uint8)
+    frames = np.stack([np.roll(base, s, axis=1) for s in range(3)])
+    f32 = compute_flows(frames)
+    f16 = compute_flows(frames, quantised=True)
+    for a, b in zip(f32, f16):
+        assert b.dtype == np.float16
+        np.testing.assert_array_equal(quantise_flow(a), b)
