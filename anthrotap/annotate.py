@@ -1,4 +1,5 @@
-"""Annotate one real video end to end, in process (library and CLI use; no Prefect).
+"""Every stage's settings (`AnnotateConfig`) and one real video end to end in process, without
+Prefect or the cache (library use; the CLI and the deployment run the `annotate` flow instead).
 
 decode -> mesh recovery -> projection -> visibility -> flow -> filtering -> metrics -> export.
 Writes the outputs of :func:`anthrotap.export.export_video_labels`, a mesh overlay

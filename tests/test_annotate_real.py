@@ -41,3 +41,14 @@ def test_labels_and_summary_of_the_real_clip(run):
     assert T == 100 and N > 0 and np.isfinite(record["tracks"]).all()
     assert (~record["occlusion"]).sum() > 0
     assert (out / "meshes" / "sports2d_demo.mp4").stat().st_size > 0
+
+
+def test_in_process_annotate_video_without_prefect(sample_video, tmp_path):
+    from anthrotap.annotate import AnnotateConfig, annotate_video
+    from anthrotap.video import DecodeConfig
+
+    summary = annotate_video(sample_video, tmp_path, AnnotateConfig(decode=DecodeConfig(max_side=320, max_frames=40)))
+    assert summary["frames"] == 40 and summary["people"] >= 1
+    record = load_training_npy(summary["outputs"]["labels"])
+    assert record["tracks"].shape[0] == 40 and np.isfinite(record["tracks"]).all()
+    assert json.loads((tmp_path / "summary" / "sports2d_demo.json").read_text())["name"] == "sports2d_demo"
