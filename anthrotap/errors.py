@@ -23,6 +23,9 @@ class VideoError(InputError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):  # picklable across processes (Dask workers)
+        return (type(self), (self.path, self.problem))
+
 
 class BodyModelError(AnthroTAPError):
     """The body model could not be built or loaded."""

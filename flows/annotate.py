@@ -8,7 +8,8 @@ No ``from __future__ import annotations`` here: Prefect reads the pydantic param
 import time
 from pathlib import Path
 
-from prefect import flow, get_run_logger
+from prefect import flow, get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
 from pydantic import BaseModel, ConfigDict, Field
@@ -39,6 +40,8 @@ class AnnotateParameters(BaseModel):
                                                          "(flow beside mesh recovery)")
     force: list[str] = Field(default_factory=list, description=f"stages to recompute even if cached: {STAGES}")
     max_videos: int | None = Field(None, ge=1, description="only the first videos (sorted by name)")
+    workers: int = Field(0, ge=0, le=64, description="0: videos one after another (a subflow each); n: videos fanned "
+                                                     "out over n Dask worker processes on this machine")
 
 
 def _sources(params: AnnotateParameters) -> tuple[list[VideoSource], list[str]]:
@@ -52,16 +55,40 @@ def _sources(params: AnnotateParameters) -> tuple[list[VideoSource], list[str]]:
 @flow(name="annotate-video", flow_run_name="{source.name}", task_runner=ThreadPoolTaskRunner(max_workers=2))
 def annotate_one(source: VideoSource, params: AnnotateParameters) -> dict:
     """All stages of one video; returns its summary row (stage timings and cache hits included)."""
+    return _pipeline(source, params, inline=False)
+
+
+@task(name="annotate-video", cache_policy=NO_CACHE)
+def annotate_video_task(source: VideoSource, params: AnnotateParameters) -> dict:
+    """All stages of one video inside one task (for Dask workers: one video per worker process)."""
+    import os
+
+    import cv2
+    import torch
+
+    threads = max(1, (os.cpu_count() or 1) // max(params.workers, 1))
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    return _pipeline(source, params, inline=True)
+
+
+def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> dict:
+    """The stage graph of one video: as Prefect tasks (subflow) or their plain functions (inline)."""
     root, cfg, force = params.cache_root, params.config, set(params.force)
-    d = decode(root, source, cfg.decode, "decode" in force)
-    flows = optical_flow.submit(root, d, cfg, "flow" in force)  # runs beside mesh recovery
-    m = mesh_recovery(root, d, cfg, "mesh_recovery" in force)
-    p = projection(root, m, cfg, "projection" in force)
-    v = visibility(root, m, p, cfg, "visibility" in force)
-    fl = flows.result()
-    f = filtering(root, p, v, fl, cfg, "filtering" in force)
-    mt = metrics(root, d, m, p, f, "metrics" in force)
-    e = export(root, source, params.output_root, d, m, p, f, mt, cfg, "export" in force)
+    call = (lambda t: t.fn) if inline else (lambda t: t)
+    d = call(decode)(root, source, cfg.decode, "decode" in force)
+    if inline:
+        fl = optical_flow.fn(root, d, cfg, "flow" in force)
+    else:
+        flows = optical_flow.submit(root, d, cfg, "flow" in force)  # runs beside mesh recovery
+    m = call(mesh_recovery)(root, d, cfg, "mesh_recovery" in force)
+    p = call(projection)(root, m, cfg, "projection" in force)
+    v = call(visibility)(root, m, p, cfg, "visibility" in force)
+    if not inline:
+        fl = flows.result()
+    f = call(filtering)(root, p, v, fl, cfg, "filtering" in force)
+    mt = call(metrics)(root, d, m, p, f, "metrics" in force)
+    e = call(export)(root, source, params.output_root, d, m, p, f, mt, cfg, "export" in force)
     refs = {r.stage: r for r in (d, m, p, v, fl, f, mt, e)}
     cache = StageCache(root)
     summary = {"name": source.name, **cache.open("metrics", mt.key).attrs,
@@ -94,18 +121,23 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
     progress = create_progress_artifact(progress=0.0, description=f"videos done of {len(sources)}")
     rows, failures = [], []
     start = time.perf_counter()
-    for i, source in enumerate(sources):
-        per_video = annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=params.concurrency))
-        state = per_video(source, params, return_state=True)
-        if state.is_completed():
-            rows.append(state.result())
+
+    def collect(source, outcome: dict):
+        if "error" in outcome:  # the failing video is reported; the others go on
+            failures.append({"name": source.name, "error": outcome["error"]})
+            log.error("video %s failed: %s", source.name, outcome["error"])
         else:
-            try:
-                state.result()
-            except Exception as exc:  # the failing video is reported; the others go on
-                failures.append({"name": source.name, "error": f"{type(exc).__name__}: {exc}"})
-                log.error("video %s failed: %s", source.name, exc)
-        update_progress_artifact(progress, progress=100.0 * (i + 1) / max(len(sources), 1))
+            rows.append(outcome["summary"])
+
+    if params.workers:
+        outcomes = fan_out.with_options(task_runner=_dask_runner(params.workers))(sources, params, str(progress))
+        for source, outcome in zip(sources, outcomes):
+            collect(source, outcome)
+    else:
+        for i, source in enumerate(sources):
+            per_video = annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=params.concurrency))
+            collect(source, _outcome(per_video(source, params, return_state=True)))
+            update_progress_artifact(progress, progress=100.0 * (i + 1) / max(len(sources), 1))
     summary = dataset_summary(rows, failures, skipped, time.perf_counter() - start)
     summary["summary_file"] = str(write_dataset_summary(Path(params.output_root), summary))
     if rows:
@@ -115,6 +147,35 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
     create_markdown_artifact(key="annotate-summary", markdown=summary_markdown(summary, params),
                              description="dataset summary")
     return summary
+
+
+def _dask_runner(workers: int):
+    from prefect_dask import DaskTaskRunner
+
+    return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
+                                          "dashboard_address": None, "host": "127.0.0.1"})
+
+
+def _outcome(state) -> dict:
+    """A finished run's state -> {"summary": ...} or {"error": "Type: message"}."""
+    try:
+        return {"summary": state.result()}
+    except Exception as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+@flow(name="annotate-fan-out", flow_run_name="{params.workers} Dask workers")
+def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id: str) -> list[dict]:
+    """Videos as tasks on Dask worker processes (LocalCluster); progress updated as they finish."""
+    from uuid import UUID
+
+    futures = [annotate_video_task.submit(source, params) for source in sources]
+    outcomes = []
+    for i, future in enumerate(futures):
+        future.wait()
+        outcomes.append(_outcome(future.state))
+        update_progress_artifact(UUID(progress_id), progress=100.0 * (i + 1) / max(len(sources), 1))
+    return outcomes
 
 
 def summary_markdown(summary: dict, params: AnnotateParameters) -> str:

@@ -15,7 +15,9 @@ PYTHON=${PYTHON:-python3}
   .venv/bin/pip install --quiet absl-py attrs flatbuffers "protobuf<5" matplotlib 2>&1 \
     | { grep -v "dependency resolver\|dependency conflicts\|mediapipe 0.10.14 requires" || true; }
 }
-.venv/bin/pip install --quiet --no-deps -e .
+# compat mode puts the repository root on sys.path (a .pth file): top-level packages such as
+# storage/ then beat same-named folders elsewhere (Dask workers add a dir holding a "storage" spill dir)
+.venv/bin/pip install --quiet --no-deps -e . --config-settings editable_mode=compat
 # Off-screen rendering (synthetic scenes) needs Mesa's EGL; install it only where it is missing.
 if ! .venv/bin/python -c "import moderngl; moderngl.create_context(standalone=True, backend='egl')" 2>/dev/null; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then

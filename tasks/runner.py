@@ -26,7 +26,7 @@ def _mark(stage: str, hit: bool) -> None:
         from prefect.client.orchestration import get_client
         from prefect.runtime import task_run
 
-        if task_run.id:
+        if task_run.id and task_run.task_name == stage:  # not when stages run inline in one task
             with get_client(sync_client=True) as client:
                 client.set_task_run_name(task_run.id, f"{stage} · {'cache hit' if hit else 'computed'}")
     except Exception:  # the mark is a convenience; never fail a stage for it

@@ -141,3 +141,17 @@ def test_killed_run_resumes_from_the_cache(server, clip, tmp_path):
     assert {s for s, h in hits.items() if h} == done_before  # only the unfinished stages ran
     assert all(cache.verify(r["stage"], r["key"]) for r in cache.entries())
     assert not any(cache.staging_dir.iterdir())  # the killed writer's staging was cleaned at start
+
+
+def test_dask_workers_fan_out_videos_and_share_the_cache(server, clip, tmp_path):
+    from flows.annotate import annotate
+
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(b"not a video")
+    params = _params(clip, tmp_path).model_copy(update={"inputs": [str(clip), str(broken)], "workers": 2})
+    fanned = annotate(params)
+    assert [v["name"] for v in fanned["videos"]] == ["clip"] and [f["name"] for f in fanned["failed"]] == ["broken"]
+    assert "broken.mp4" in fanned["failed"][0]["error"]
+    assert not any(_hits(fanned).values())
+    sequential = annotate(params.model_copy(update={"inputs": [str(clip)], "workers": 0}))
+    assert all(_hits(sequential).values())  # same keys whichever way the videos ran
