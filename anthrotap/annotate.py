@@ -26,7 +26,6 @@ from .video import DecodeConfig, read_frames
 __all__ = ["AnnotateConfig", "annotate_video"]
 
 log = logging.getLogger(__name__)
-MESH_OVERLAY_POINTS = 1500
 
 
 class AnnotateConfig(BaseModel):
@@ -60,9 +59,7 @@ def annotate_video(path, out_root, config: AnnotateConfig | None = None, name: s
     frames, fps = timed("decode", read_frames, path, config.decode)
     body = load_body_model()
     meshes = timed("mesh_recovery", recover_meshes, frames, fps, config.mesh_recovery, body=body)
-    rest = body.rest_vertices if meshes.body_model == "anny" else np.nan_to_num(meshes.vertices[meshes.tracked][0]) \
-        if meshes.tracked.any() else body.rest_vertices
-    vertex_ids = sample_track_vertices(rest, config.tracks)
+    vertex_ids = sample_track_vertices(meshes.sampling_mesh(body.rest_vertices), config.tracks)
     annotation = timed("annotate", annotate_meshes, meshes.vertices, meshes.tracked, meshes.faces, meshes.intrinsics,
                        vertex_ids, frames=frames, visibility=config.visibility, flow=config.flow,
                        filtering=config.filtering)
@@ -70,13 +67,8 @@ def annotate_video(path, out_root, config: AnnotateConfig | None = None, name: s
     label_visible = annotation.label_visible
     outputs = timed("export", export_video_labels, out_root, name, frames, fps, tracks, label_visible, config.export)
     if meshes.n_people:
-        from .camera import project
-
-        V = meshes.vertices.shape[2]
-        pick = np.linspace(0, V - 1, min(MESH_OVERLAY_POINTS, V)).astype(np.int64)
-        points, _ = project(meshes.vertices[:, :, pick], meshes.intrinsics)
         outputs["mesh_overlay"] = str(timed("mesh_overlay", write_mesh_overlay_video, out_root / "meshes" / f"{name}.mp4",
-                                            frames, points, meshes.tracked, fps))
+                                            frames, meshes.overlay_points(), meshes.tracked, fps))
     H, W = frames.shape[1:3]
     observed = meshes.observed
     summary = {

@@ -10,7 +10,6 @@ Small people are often missed by the full-frame detector; :func:`detect_in_crops
 landmark model on given boxes (predicted from a person's track) at a larger scale.
 """
 
-import logging
 import warnings
 from dataclasses import dataclass
 
@@ -23,7 +22,6 @@ from .pose_bundle import ensure_pose_bundle
 
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "keypoint_boxes"]
 
-log = logging.getLogger(__name__)
 N_LANDMARKS = 33
 # mediapipe's result parsing calls a deprecated protobuf API on every frame
 warnings.filterwarnings("ignore", message="SymbolDatabase.GetPrototype", category=UserWarning)

@@ -19,7 +19,6 @@ frame for the orientation (the Kabsch one and the same turned 180 degrees about 
 are optimised per frame; the better one seeds the joint fit of the whole track.
 """
 
-import logging
 import math
 import warnings
 from dataclasses import dataclass
@@ -37,7 +36,6 @@ from .landmarks import FIT_NAMES
 
 __all__ = ["FitConfig", "BodyFit", "fit_people", "POSE_STD"]
 
-log = logging.getLogger(__name__)
 
 #: Standard deviation (rad) of the pose prior per optimised bone; other bones stay at rest.
 POSE_STD = {

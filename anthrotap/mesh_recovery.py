@@ -71,16 +71,44 @@ class MeshSequence:
         """(T,) int people with a trusted mesh in each frame."""
         return self.tracked.sum(0)
 
+    def sampling_mesh(self, anny_rest: np.ndarray) -> np.ndarray:
+        """(V, 3) mesh to sample track vertices on: Anny's rest mesh, or for another body model
+        its first posed mesh (``anny_rest`` when nobody is tracked)."""
+        if self.body_model == "anny" or not self.tracked.any():
+            return anny_rest
+        return np.nan_to_num(self.vertices[self.tracked][0])
 
-def _posed(body: BodyModel, fit: BodyFit, mask: np.ndarray) -> np.ndarray:
-    P, T = mask.shape
-    verts = np.full((P, T, body.n_vertices, 3), np.nan, np.float32)
+    def overlay_points(self, n: int = 1500) -> np.ndarray:
+        """(P, T, n, 2) pixel xy of n evenly picked vertices per person (for the mesh overlay)."""
+        from .camera import project
+
+        V = self.vertices.shape[2]
+        pick = np.linspace(0, V - 1, min(n, V)).astype(np.int64)
+        return project(self.vertices[:, :, pick], self.intrinsics)[0]
+
+
+def _pose_tracks(model, body_pose, shape, global_orient, transl, tracked) -> np.ndarray:
+    """(P, T, V, 3) float32 camera-frame vertices where ``tracked`` (P, T), NaN elsewhere.
+
+    model: a :class:`BodyModel` or an SMPL model (both take pose, shape (1, S), orient, transl).
+    """
+    P, T = tracked.shape
+    verts = np.full((P, T, model.n_vertices, 3), np.nan, np.float32)
     for p in range(P):
-        ts = np.flatnonzero(mask[p])
+        ts = np.flatnonzero(tracked[p])
         if len(ts):
-            verts[p, ts] = body.posed_vertices(fit.body_pose[p, ts], fit.phenotype[p:p + 1],
-                                               fit.global_orient[p, ts], fit.transl[p, ts])
+            verts[p, ts] = model.posed_vertices(body_pose[p, ts], shape[p:p + 1], global_orient[p, ts], transl[p, ts])
     return verts
+
+
+def _body_model(kind: str, body: BodyModel | None, smpl_model_path, source: str):
+    if kind != "smpl":
+        return body or load_body_model()
+    if smpl_model_path is None:
+        raise InputError(f"{source}: SMPL meshes need smpl_model_path (a converted SMPL .npz)")
+    from .smpl_model import load_smpl_model
+
+    return load_smpl_model(str(smpl_model_path))
 
 
 def meshes_from_fit(tracks: PersonTracks, fit: BodyFit, intrinsics: Intrinsics, body: BodyModel,
@@ -89,7 +117,8 @@ def meshes_from_fit(tracks: PersonTracks, fit: BodyFit, intrinsics: Intrinsics, 
     tracked = fit.fitted & (tracks.observed | (tracks.bridged if bridge_gaps else False))
     params = {"body_pose": fit.body_pose, "shape": fit.phenotype, "global_orient": fit.global_orient,
               "transl": fit.transl}
-    return MeshSequence(_posed(body, fit, tracked), tracked, body.faces, intrinsics, "anny", params,
+    verts = _pose_tracks(body, fit.body_pose, fit.phenotype, fit.global_orient, fit.transl, tracked)
+    return MeshSequence(verts, tracked, body.faces, intrinsics, "anny", params,
                         tracks.observed.copy(), fit.flagged.copy(), fit.residual_px.copy(), dict(stats or {}))
 
 
@@ -121,22 +150,9 @@ def meshes_from_hmr(results: HmrResults, n_frames: int, frame_size_hw, smpl_mode
     tr = np.zeros((P, n_frames, 3), np.float32)
     body_pose[p_of, t_of], go[p_of, t_of], tr[p_of, t_of] = results["body_pose"], results["global_orient"], results["transl"]
     shape = np.stack([np.median(results["betas"][p_of == p], 0) for p in range(P)]) if P else np.zeros((0, 10), np.float32)
-    if results["body_model"] == "smpl":
-        if smpl_model_path is None:
-            raise InputError(f"{source}: SMPL results need smpl_model_path (a converted SMPL .npz)")
-        from .smpl_model import load_smpl_model
-
-        model = load_smpl_model(str(smpl_model_path))
-        faces, V = model.faces, model.n_vertices
-        pose_fn = lambda p, ts: model.posed_vertices(body_pose[p, ts], shape[p:p + 1], go[p, ts], tr[p, ts])
-    else:
-        model = body or load_body_model()
-        faces, V = model.faces, model.n_vertices
-        pose_fn = lambda p, ts: model.posed_vertices(body_pose[p, ts], shape[p:p + 1], go[p, ts], tr[p, ts])
-    verts = np.full((P, n_frames, V, 3), np.nan, np.float32)
-    for p in range(P):
-        ts = np.flatnonzero(tracked[p])
-        verts[p, ts] = pose_fn(p, ts)
+    model = _body_model(str(results["body_model"]), body, smpl_model_path, source)
+    faces = model.faces
+    verts = _pose_tracks(model, body_pose, shape, go, tr, tracked)
     params = {"body_pose": body_pose, "shape": shape.astype(np.float32), "global_orient": go, "transl": tr}
     return MeshSequence(verts, tracked, faces, K, str(results["body_model"]), params, tracked.copy(),
                         np.zeros_like(tracked), np.full(tracked.shape, np.nan, np.float32),
@@ -206,21 +222,9 @@ def meshes_from_arrays(arrays: dict, attrs: dict, body: BodyModel | None = None,
     """Inverse of :func:`mesh_arrays` (vertices posed again from the stored parameters)."""
     params = {k[len("param_"):]: v for k, v in arrays.items() if k.startswith("param_")}
     tracked = np.asarray(arrays["tracked"], bool)
-    P, T = tracked.shape
-    if attrs["body_model"] == "smpl":
-        from .smpl_model import load_smpl_model
-
-        if smpl_model_path is None:
-            raise InputError("stored SMPL meshes need smpl_model_path to be posed again")
-        model = load_smpl_model(str(smpl_model_path))
-    else:
-        model = body or load_body_model()
-    verts = np.full((P, T, model.n_vertices, 3), np.nan, np.float32)
-    for p in range(P):
-        ts = np.flatnonzero(tracked[p])
-        if len(ts):
-            verts[p, ts] = model.posed_vertices(params["body_pose"][p, ts], params["shape"][p:p + 1],
-                                                params["global_orient"][p, ts], params["transl"][p, ts])
+    model = _body_model(attrs["body_model"], body, smpl_model_path, "stored meshes")
+    verts = _pose_tracks(model, params["body_pose"], params["shape"], params["global_orient"], params["transl"],
+                         tracked)
     return MeshSequence(verts, tracked, model.faces, Intrinsics(**attrs["intrinsics"]), attrs["body_model"], params,
                         np.asarray(arrays["observed"], bool), np.asarray(arrays["flagged"], bool),
                         np.asarray(arrays["residual_px"], np.float32), dict(attrs.get("stats", {})))

@@ -77,17 +77,22 @@ def _hash_file(digest, path: Path) -> None:
             digest.update(block)
 
 
-def content_hash(path) -> str:
-    """SHA-256 hex digest of a video file, a frame folder, or a list of frame files (streamed,
-    constant memory). Frames hash with their file names, in natural order."""
+def _frame_source(path) -> tuple[Path, list[Path] | None]:
+    """A source as (path, frame files): files for a frame folder or list, None for a video file."""
     if isinstance(path, (list, tuple)):
         files = [Path(f) for f in path]
         if not files:
             raise VideoError("<frame list>", "holds no frames")
-    else:
-        path = Path(path)
-        _check_exists(path)
-        files = list_frame_files(path) if path.is_dir() else None
+        return files[0].parent, files
+    path = Path(path)
+    _check_exists(path)
+    return path, (list_frame_files(path) if path.is_dir() else None)
+
+
+def content_hash(path) -> str:
+    """SHA-256 hex digest of a video file, a frame folder, or a list of frame files (streamed,
+    constant memory). Frames hash with their file names, in natural order."""
+    path, files = _frame_source(path)
     digest = hashlib.sha256()
     if files is None:
         _hash_file(digest, path)
@@ -184,16 +189,7 @@ def read_frames(path, config: DecodeConfig | None = None) -> tuple[np.ndarray, f
     config = config or DecodeConfig()
     frames: list[np.ndarray] = []
     limit = config.max_frames or np.inf
-    files = None
-    if isinstance(path, (list, tuple)):
-        files = [Path(f) for f in path]
-        if not files:
-            raise VideoError("<frame list>", "holds no frames")
-    else:
-        path = Path(path)
-        _check_exists(path)
-        if path.is_dir():
-            files = list_frame_files(path)
+    path, files = _frame_source(path)
     if files is not None:
         fps = config.folder_fps
         for file in files:

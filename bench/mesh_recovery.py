@@ -25,7 +25,7 @@ from anthrotap.detection import detect_people
 from anthrotap.fitting import fit_people
 from anthrotap.flow import compute_flows
 from anthrotap.landmarks import BLAZEPOSE_TO_FIT
-from anthrotap.mesh_recovery import MeshRecoveryConfig, meshes_from_fit
+from anthrotap.mesh_recovery import meshes_from_fit
 from anthrotap.pipeline import TrackConfig, annotate_meshes, sample_track_vertices
 from anthrotap.recall import recover_missed
 from anthrotap.synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene

@@ -30,7 +30,6 @@ import shutil
 import socket
 import time
 import uuid
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,7 +79,7 @@ def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
     if present != set(stats):
         return False
     try:
-        return all(list(_file_stats(group_dir, [rel]).values())[0] == list(v) for rel, v in stats.items())
+        return _file_stats(group_dir, stats) == {rel: list(v) for rel, v in stats.items()}
     except FileNotFoundError:
         return False
 

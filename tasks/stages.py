@@ -91,13 +91,10 @@ def mesh_recovery(cache_root: str, decoded: StageRef, config: AnnotateConfig, fo
 @task(name="projection", **_TASK)
 def projection(cache_root: str, meshes: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
     def compute(cache):
-        m = _meshes(cache, meshes, config)
-        rest = np.nan_to_num(m.vertices[m.tracked][0]) if m.body_model != "anny" and m.tracked.any() else None
-        if rest is None:
-            from anthrotap.body import load_body_model
+        from anthrotap.body import load_body_model
 
-            rest = load_body_model().rest_vertices
-        ids = sample_track_vertices(rest, config.tracks)
+        m = _meshes(cache, meshes, config)
+        ids = sample_track_vertices(m.sampling_mesh(load_body_model().rest_vertices), config.tracks)
         p = project_tracks(m.vertices, m.tracked, ids, m.intrinsics)
         return {"tracks": p.tracks, "tracked": p.tracked, "in_view": p.in_view, "person": p.person,
                 "vertex": p.vertex, "vertex_ids": ids}, {}
@@ -191,12 +188,8 @@ def export(cache_root: str, source: VideoSource, output_root: str, decoded: Stag
         m_entry = open_input(cache, meshes)
         if m_entry.array("tracked").any():
             if not _written_from(mesh_video, meshes.key + decoded.key):
-                from anthrotap.camera import project
-
                 m = _meshes(cache, meshes, config)
-                pick = np.linspace(0, m.vertices.shape[2] - 1, min(1500, m.vertices.shape[2])).astype(np.int64)
-                pts, _ = project(m.vertices[:, :, pick], m.intrinsics)
-                write_mesh_overlay_video(mesh_video, frames, pts, m.tracked, fps)
+                write_mesh_overlay_video(mesh_video, frames, m.overlay_points(), m.tracked, fps)
                 _mark_written(mesh_video, meshes.key + decoded.key)
             outputs["mesh_overlay"] = str(mesh_video)
         return {}, {"outputs": outputs, "name": name}

@@ -6,7 +6,6 @@ SIGKILL resumes; a batch with a corrupt video completes the others and reports t
 """
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
