@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["as_array"]
+__all__ = ["as_array", "as_array_like", "as_frames"]
 
 
 def as_array(value, name: str, spec: str, dims: dict | None = None, dtype=None) -> np.ndarray:
@@ -41,20 +41,48 @@ def as_array(value, name: str, spec: str, dims: dict | None = None, dtype=None) 
         raise TypeError(f"{name}: cannot convert {type(value).__name__} to an array: {exc}") from exc
     if arr.dtype == object:
         raise TypeError(f"{name}: expected a numeric array, got dtype object")
+    _check_shape(arr.shape, name, spec, dims)
+    return arr
+
+
+def _check_shape(shape: tuple, name: str, spec: str, dims: dict | None) -> None:
     parts = [p.strip() for p in spec.split(",")] if spec else []
-    if arr.ndim != len(parts):
-        raise InputError(f"{name}: expected shape ({spec}), got {arr.shape}")
+    if len(shape) != len(parts):
+        raise InputError(f"{name}: expected shape ({spec}), got {shape}")
     bound = {} if dims is None else dims
-    for axis, (part, size) in enumerate(zip(parts, arr.shape)):
+    for axis, (part, size) in enumerate(zip(parts, shape)):
         if part == "*":
             continue
         if part.isdigit():
             if size != int(part):
-                raise InputError(f"{name}: expected shape ({spec}), got {arr.shape} (axis {axis})")
+                raise InputError(f"{name}: expected shape ({spec}), got {shape} (axis {axis})")
             continue
         if part in bound and bound[part] != size:
             raise InputError(
-                f"{name}: expected shape ({spec}) with {part}={bound[part]}, got {arr.shape}"
+                f"{name}: expected shape ({spec}) with {part}={bound[part]}, got {shape}"
             )
         bound[part] = size
-    return arr
+
+
+def as_array_like(value, name: str, spec: str, dims: dict | None = None, dtype_kind: str | None = None):
+    """Check the shape of an array-like without loading it (a Zarr array, a lazily posed mesh
+    sequence, or a NumPy array); anything else goes through :func:`as_array`.
+
+    Large per-frame inputs (frames, flows, vertices) are read one frame or window at a time, so
+    they stay on disk until needed. ``dtype_kind``: required ``numpy.dtype.kind`` (e.g. ``"u"``).
+    """
+    if not (hasattr(value, "shape") and hasattr(value, "dtype") and hasattr(value, "__getitem__")):
+        value = as_array(value, name, spec, dims)
+    shape = tuple(int(s) for s in value.shape)
+    if dtype_kind is not None and np.dtype(value.dtype).kind not in dtype_kind:
+        raise InputError(f"{name}: expected dtype kind {dtype_kind!r}, got {value.dtype}")
+    _check_shape(shape, name, spec, dims)
+    return value
+
+
+def as_frames(frames, name: str = "frames", dims: dict | None = None, spec: str = "T,H,W,3"):
+    """Video frames (T, H, W, 3) uint8 RGB, left lazy when they already are uint8 (a Zarr array
+    from the cache is read frame by frame); other inputs are converted to a uint8 array."""
+    if getattr(frames, "dtype", None) == np.uint8 and hasattr(frames, "shape"):
+        return as_array_like(frames, name, spec, dims)
+    return as_array(frames, name, spec, dims, dtype=np.uint8)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_array
+from ._checks import as_frames
 from .pose_bundle import ensure_pose_bundle
 
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "keypoint_boxes"]
@@ -117,7 +117,7 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     Detections with keypoints in pixels of ``frames``.
     """
     config = config or DetectionConfig()
-    frames = as_array(frames, "frames", "T,H,W,3", dtype=np.uint8)
+    frames = as_frames(frames)
     T, H, W, _ = frames.shape
     scale = min(1.0, config.max_side / max(H, W))
     per_frame = []
@@ -125,12 +125,13 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker, \
             _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
         for t in range(T):
-            frame = frames[t] if scale == 1.0 else cv2.resize(
-                frames[t], (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
+            full = frames[t]
+            frame = full if scale == 1.0 else cv2.resize(
+                full, (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
             result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
             people = _people(result, np.array([W, H], np.float64), np.zeros(2))
             if tiles and t % config.tile_every == 0:
-                people += _search_tiles(still, frames[t], tiles, people, config)
+                people += _search_tiles(still, full, tiles, people, config)
             per_frame.append(people)
     return Detections.from_lists(per_frame)
 
@@ -191,7 +192,7 @@ class CropDetector:
 
     def __init__(self, frames, config: DetectionConfig | None = None):
         self.config = config or DetectionConfig()
-        self.frames = as_array(frames, "frames", "T,H,W,3", dtype=np.uint8)
+        self.frames = as_frames(frames)
         self.crops_run = 0
         self._landmarker = None
 
@@ -215,7 +216,7 @@ class CropDetector:
         if sx1 <= sx0 or sy1 <= sy0:
             return None
         crop = np.zeros((size, size, 3), np.uint8)  # black outside the frame
-        crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = self.frames[t, sy0:sy1, sx0:sx1]
+        crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = self.frames[t][sy0:sy1, sx0:sx1]
         side = self.config.crop_side
         crop = cv2.resize(crop, (side, side), interpolation=cv2.INTER_AREA if size > side else cv2.INTER_LINEAR)
         self.crops_run += 1

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_array
+from ._checks import as_array, as_frames
 from .errors import InputError
 
 __all__ = [
@@ -202,7 +202,7 @@ def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: i
     frames : (T, H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool
     """
     dims: dict = {}
-    frames = as_array(frames, "frames", "T,H,W,3", dims)
+    frames = as_frames(frames, dims=dims)
     tracks = as_array(tracks, "tracks", "N,T,2", dims)
     visible = as_array(visible, "visible", "N,T", dims).astype(bool)
     N = dims["N"]
@@ -242,7 +242,7 @@ def write_mesh_overlay_video(path, frames, mesh_points, tracked, fps: float) -> 
     frames : (T, H, W, 3) uint8 RGB; mesh_points : (P, T, M, 2) pixel xy; tracked : (P, T) bool
     """
     dims: dict = {}
-    frames = as_array(frames, "frames", "T,H,W,3", dims)
+    frames = as_frames(frames, dims=dims)
     pts = as_array(mesh_points, "mesh_points", "P,T,M,2", dims)
     tracked = as_array(tracked, "tracked", "P,T", dims).astype(bool)
     colours = _colours(dims["P"])
@@ -267,8 +267,8 @@ def safe_name(name: str) -> str:
 
 def write_video(path, frames, fps: float) -> Path:
     """Write (T, H, W, 3) uint8 RGB frames as an mp4 (``mp4v``), atomically."""
-    frames = np.asarray(frames)
-    return _write_frames(path, iter(frames), (frames.shape[2], frames.shape[1]), fps)
+    frames = as_frames(frames)
+    return _write_frames(path, (frames[t] for t in range(len(frames))), (frames.shape[2], frames.shape[1]), fps)
 
 
 def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
@@ -305,7 +305,7 @@ def export_video_labels(out_root, name: str, frames, fps: float, tracks, label_v
     config = config or ExportConfig()
     out_root = Path(out_root)
     stem = safe_name(name)
-    frames = np.asarray(frames)
+    frames = as_frames(frames)
     keep = select_trainable_tracks(label_visible, config.min_visible_frames)
     tracks = np.asarray(tracks)[keep]
     label_visible = np.asarray(label_visible, bool)[keep]
@@ -319,7 +319,7 @@ def export_video_labels(out_root, name: str, frames, fps: float, tracks, label_v
     if config.overlay:
         outputs["overlay"] = str(write_overlay_video(out_root / "overlays" / f"{stem}.mp4", frames, tracks,
                                                      label_visible, fps, config.overlay_tracks, config.overlay_trail))
-    if config.tapvid_pickle:
-        entry = tapvid_entry(frames, tracks, label_visible)
+    if config.tapvid_pickle:  # the TAP-Vid format holds the video itself: loaded whole here
+        entry = tapvid_entry(np.asarray(frames), tracks, label_visible)
         outputs["tapvid"] = str(save_tapvid_pickle(out_root / "tapvid" / f"{stem}.pkl", {stem: entry}))
     return outputs

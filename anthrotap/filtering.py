@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_array
+from ._checks import as_array, as_array_like
 from .sampling import bilinear_sample
 
 __all__ = ["FilterParams", "FilterResult", "filter_tracks", "training_visibility"]
@@ -63,7 +63,7 @@ def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterPa
     visible : (N, T) bool
         Ray-casting visibility v.
     flow_fwd : (T-1, H, W, 2) float
-        F_{t->t+1}.
+        F_{t->t+1}; any array-like indexed ``flow[t]`` (a cache array is never loaded whole).
     flow_bwd : (T-1, H, W, 2) float
         F_{t+1->t}.
     params : FilterParams, optional
@@ -79,8 +79,8 @@ def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterPa
     visible = as_array(visible, "visible", "N,T", dims).astype(bool)
     N, T = dims["N"], dims["T"]
     dims["S"] = T - 1
-    fwd = as_array(flow_fwd, "flow_fwd", "S,H,W,2", dims)
-    bwd = as_array(flow_bwd, "flow_bwd", "S,H,W,2", dims)
+    fwd = as_array_like(flow_fwd, "flow_fwd", "S,H,W,2", dims, dtype_kind="f")  # read one pair at a time
+    bwd = as_array_like(flow_bwd, "flow_bwd", "S,H,W,2", dims, dtype_kind="f")
 
     tracked = tracked & np.isfinite(X).all(axis=-1)
     exists = tracked[:, :-1] & tracked[:, 1:]

@@ -5,14 +5,14 @@ backward flows F_{t+1->t}, each (T-1, H, W, 2) float32 with [..., 0] = dx and [.
 pixels (pixel centres at integer coordinates): frame_t(x) ~ frame_{t+1}(x + F_{t->t+1}(x)).
 """
 
-from typing import Literal
+from typing import Iterator, Literal
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 
-__all__ = ["FlowConfig", "compute_flows", "flow_pair", "quantise_flow", "FLOW_STORAGE_STEP"]
+__all__ = ["FlowConfig", "compute_flows", "iter_flows", "flow_pair", "quantise_flow", "FLOW_STORAGE_STEP"]
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -43,37 +43,58 @@ def flow_pair(dis, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, n
     return fwd, bwd
 
 
+def _checked_frames(frames):
+    """Frames left as they are when they look like (T, H, W[, 3]) uint8 (e.g. a cache array)."""
+    if getattr(frames, "ndim", None) not in (3, 4) or getattr(frames, "dtype", None) != np.uint8:
+        frames = np.asarray(frames)
+        if frames.ndim not in (3, 4) or frames.dtype != np.uint8:
+            raise ValueError(f"frames: expected (T, H, W[, 3]) uint8, got {frames.shape} {frames.dtype}")
+    return frames
+
+
+def iter_flows(frames, config: FlowConfig | None = None, quantised: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Forward and backward DIS flow of each consecutive pair, one pair at a time.
+
+    frames : (T, H, W, 3) uint8 RGB or (T, H, W) gray, any array-like read by ``frames[t]``
+    (a cache array streams from disk). Each frame is converted once and used by its two pairs.
+
+    Yields T-1 pairs (F_{t->t+1}, F_{t+1->t}), each (H, W, 2) float32 (float16 if ``quantised``).
+    """
+    config = config or FlowConfig()
+    frames = _checked_frames(frames)
+    T = int(frames.shape[0])
+    if config.threads:
+        cv2.setNumThreads(config.threads)
+    dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
+    previous = _gray(frames[0]) if T else None
+    for t in range(T - 1):
+        current = _gray(frames[t + 1])
+        f, b = flow_pair(dis, previous, current)
+        yield (quantise_flow(f), quantise_flow(b)) if quantised else (f, b)
+        previous = current
+
+
 def compute_flows(frames, config: FlowConfig | None = None, quantised: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Forward and backward DIS flow for every consecutive pair.
+    """Forward and backward DIS flow for every consecutive pair (all in memory; see
+    :func:`iter_flows` to stream them).
 
     Parameters
     ----------
     frames : (T, H, W, 3) uint8 RGB, or (T, H, W) uint8 gray
     config : FlowConfig, optional
-    quantised : return the storage form (:func:`quantise_flow`, float16) built pair by pair,
-        which needs a quarter of the float32 result's memory at peak
+    quantised : return the storage form (:func:`quantise_flow`, float16)
 
     Returns
     -------
     flow_fwd : (T-1, H, W, 2) float32 (float16 if ``quantised``)
     flow_bwd : (T-1, H, W, 2) float32 (float16 if ``quantised``)
     """
-    config = config or FlowConfig()
-    frames = np.asarray(frames)
-    if frames.ndim not in (3, 4) or frames.dtype != np.uint8:
-        raise ValueError(f"frames: expected (T, H, W[, 3]) uint8, got {frames.shape} {frames.dtype}")
-    T, H, W = frames.shape[:3]
-    if config.threads:
-        cv2.setNumThreads(config.threads)
-    dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
+    frames = _checked_frames(frames)
+    T, H, W = (int(v) for v in frames.shape[:3])
     fwd = np.empty((max(T - 1, 0), H, W, 2), np.float16 if quantised else np.float32)
     bwd = np.empty_like(fwd)
-    previous = _gray(frames[0]) if T else None
-    for t in range(T - 1):  # each frame converted once and reused by its two pairs
-        current = _gray(frames[t + 1])
-        f, b = flow_pair(dis, previous, current)
-        fwd[t], bwd[t] = (quantise_flow(f), quantise_flow(b)) if quantised else (f, b)
-        previous = current
+    for t, (f, b) in enumerate(iter_flows(frames, config, quantised)):
+        fwd[t], bwd[t] = f, b
     return fwd, bwd
 
 

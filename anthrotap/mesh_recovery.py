@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ._checks import as_frames
 from .body import BodyModel, load_body_model
 from .camera import Intrinsics
 from .detection import DetectionConfig, Detections, detect_people
@@ -24,6 +25,7 @@ from .errors import InputError
 from .fitting import BodyFit, FitConfig, fit_people
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
+from .posed_vertices import PosedVertices, vertex_windows
 from .recall import RecallConfig, recover_missed
 from .synth.oracle import OracleConfig
 from .tracking import PersonTracks, TrackingConfig, track_people
@@ -52,7 +54,7 @@ class MeshRecoveryConfig(BaseModel):
 class MeshSequence:
     """Meshes of P person tracks over T frames."""
 
-    vertices: np.ndarray  #: (P, T, V, 3) float32 camera frame, NaN where not tracked
+    vertices: "np.ndarray | PosedVertices"  #: (P, T, V, 3) float32 camera frame, NaN where not tracked
     tracked: np.ndarray  #: (P, T) bool, a mesh exists and is trusted
     faces: np.ndarray  #: (F, 3) int64
     intrinsics: Intrinsics
@@ -76,29 +78,28 @@ class MeshSequence:
         its first posed mesh (``anny_rest`` when nobody is tracked)."""
         if self.body_model == "anny" or not self.tracked.any():
             return anny_rest
-        return np.nan_to_num(self.vertices[self.tracked][0])
+        p, t = np.argwhere(self.tracked)[0]
+        return np.nan_to_num(np.asarray(self.vertices[p, t]))
 
     def overlay_points(self, n: int = 1500) -> np.ndarray:
         """(P, T, n, 2) pixel xy of n evenly picked vertices per person (for the mesh overlay)."""
         from .camera import project
 
-        V = self.vertices.shape[2]
+        P, T, V = self.vertices.shape[:3]
         pick = np.linspace(0, V - 1, min(n, V)).astype(np.int64)
-        return project(self.vertices[:, :, pick], self.intrinsics)[0]
+        out = np.empty((P, T, len(pick), 2), np.float32)
+        for t0, t1, block in vertex_windows(self.vertices):
+            out[:, t0:t1] = project(block[:, :, pick], self.intrinsics)[0]
+        return out
 
 
-def _pose_tracks(model, body_pose, shape, global_orient, transl, tracked) -> np.ndarray:
-    """(P, T, V, 3) float32 camera-frame vertices where ``tracked`` (P, T), NaN elsewhere.
+def _pose_tracks(model, body_pose, shape, global_orient, transl, tracked) -> PosedVertices:
+    """(P, T, V, 3) float32 camera-frame vertices where ``tracked`` (P, T), NaN elsewhere, posed
+    on access a window of frames at a time (:class:`PosedVertices`).
 
     model: a :class:`BodyModel` or an SMPL model (both take pose, shape (1, S), orient, transl).
     """
-    P, T = tracked.shape
-    verts = np.full((P, T, model.n_vertices, 3), np.nan, np.float32)
-    for p in range(P):
-        ts = np.flatnonzero(tracked[p])
-        if len(ts):
-            verts[p, ts] = model.posed_vertices(body_pose[p, ts], shape[p:p + 1], global_orient[p, ts], transl[p, ts])
-    return verts
+    return PosedVertices(model, body_pose, shape, global_orient, transl, tracked)
 
 
 def _body_model(kind: str, body: BodyModel | None, smpl_model_path, source: str):
@@ -185,8 +186,8 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     scene : the synthetic scene (oracle backend)
     """
     config = config or MeshRecoveryConfig()
-    frames = np.asarray(frames)
-    T, H, W = frames.shape[:3]
+    frames = as_frames(frames)  # a cache array stays on disk: read frame by frame
+    T, H, W = (int(v) for v in frames.shape[:3])
     if config.backend == "oracle":
         if scene is None:
             raise InputError("mesh recovery: backend 'oracle' works on synthetic scenes only (pass scene=)")

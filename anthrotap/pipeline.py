@@ -12,11 +12,12 @@ from typing import Literal, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_array
+from ._checks import as_array, as_array_like
 from .body import farthest_point_sampling
 from .camera import Intrinsics, in_image, project
 from .filtering import FilterParams, FilterResult, filter_tracks, training_visibility
 from .flow import FlowConfig, compute_flows
+from .posed_vertices import vertex_windows
 from .visibility import DEFAULT_EPS_HIT, visible
 
 __all__ = [
@@ -77,7 +78,8 @@ def project_tracks(people_vertices, tracked, vertex_ids, intrinsics: Intrinsics)
 
     Parameters
     ----------
-    people_vertices : (P, T, V, 3) float, camera frame
+    people_vertices : (P, T, V, 3) float, camera frame (an array or a lazily posed
+        :class:`~anthrotap.posed_vertices.PosedVertices`)
     tracked : (P, T) bool
     vertex_ids : (Q,) int
     intrinsics : Intrinsics
@@ -87,11 +89,14 @@ def project_tracks(people_vertices, tracked, vertex_ids, intrinsics: Intrinsics)
     ProjectedTracks with N = P * Q
     """
     dims: dict = {}
-    verts = as_array(people_vertices, "people_vertices", "P,T,V,3", dims)
+    verts = as_array_like(people_vertices, "people_vertices", "P,T,V,3", dims, dtype_kind="f")
     tracked = as_array(tracked, "tracked", "P,T", dims).astype(bool)
     ids = as_array(vertex_ids, "vertex_ids", "Q", dims).astype(np.int64)
     P, T, Q = dims["P"], dims["T"], dims["Q"]
-    xy, in_front = project(verts[:, :, ids], intrinsics)  # (P, T, Q, 2)
+    xy = np.empty((P, T, Q, 2), np.float32)
+    in_front = np.empty((P, T, Q), bool)
+    for t0, t1, block in vertex_windows(verts):  # a window of frames at a time: bounded memory
+        xy[:, t0:t1], in_front[:, t0:t1] = project(block[:, :, ids], intrinsics)
     xy = xy.transpose(0, 2, 1, 3).reshape(P * Q, T, 2)
     in_front = in_front.transpose(0, 2, 1).reshape(P * Q, T)
     tracked_n = np.repeat(tracked, Q, axis=0)
@@ -117,7 +122,7 @@ def visibility_sequence(people_vertices, tracked, faces, vertex_ids, config: Vis
     """
     config = config or VisibilityConfig()
     dims: dict = {}
-    verts = as_array(people_vertices, "people_vertices", "P,T,V,3", dims)
+    verts = as_array_like(people_vertices, "people_vertices", "P,T,V,3", dims, dtype_kind="f")  # read frame by frame
     tracked = as_array(tracked, "tracked", "P,T", dims).astype(bool)
     ids = as_array(vertex_ids, "vertex_ids", "Q", dims).astype(np.int64)
     P, T, Q = dims["P"], dims["T"], dims["Q"]

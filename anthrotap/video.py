@@ -9,6 +9,7 @@ frame's name and bytes, in frame order), the root of all cache keys.
 import hashlib
 import re
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -26,6 +27,7 @@ __all__ = [
     "content_hash",
     "probe",
     "read_frames",
+    "stream_frames",
 ]
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -166,6 +168,59 @@ def _resize(frame: np.ndarray, max_side: int | None) -> np.ndarray:
     return cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
 
 
+def stream_frames(path, config: DecodeConfig | None = None) -> tuple[Iterator[np.ndarray], float]:
+    """Decode a source one frame at a time (memory: one frame).
+
+    Parameters and errors as :func:`read_frames`; errors about a frame are raised when the
+    iterator reaches it.
+
+    Returns
+    -------
+    frames : iterator of (H, W, 3) uint8 RGB, already downscaled to ``config.max_side``
+    fps : float
+    """
+    config = config or DecodeConfig()
+    limit = config.max_frames or np.inf
+    path, files = _frame_source(path)
+    if files is not None:
+        return _folder_frames(files, limit, config.max_side), config.folder_fps
+    cap = _open_capture(path)
+    fps = cap.get(cv2.CAP_PROP_FPS) or config.folder_fps
+    return _file_frames(cap, path, limit, config.max_side), float(fps)
+
+
+def _folder_frames(files: list[Path], limit: float, max_side: int | None) -> Iterator[np.ndarray]:
+    first = None
+    for n, file in enumerate(files):
+        if n >= limit:
+            break
+        _check_exists(file)
+        image = _read_image(file)
+        if first is None:
+            first = image.shape
+        elif image.shape != first:
+            raise VideoError(file, f"frame size {image.shape[1]}x{image.shape[0]} differs from the "
+                                   f"first frame's {first[1]}x{first[0]}")
+        yield _resize(image, max_side)
+
+
+def _file_frames(cap: cv2.VideoCapture, path: Path, limit: float, max_side: int | None) -> Iterator[np.ndarray]:
+    n = 0
+    try:
+        while n < limit:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if frame.ndim == 2:
+                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+            n += 1
+            yield _resize(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), max_side)
+    finally:
+        cap.release()
+    if n == 0:
+        raise VideoError(path, "has no decodable frames")
+
+
 def read_frames(path, config: DecodeConfig | None = None) -> tuple[np.ndarray, float]:
     """Decode a source.
 
@@ -186,34 +241,5 @@ def read_frames(path, config: DecodeConfig | None = None) -> tuple[np.ndarray, f
         Missing, empty, unreadable or zero-frame source; a frame folder with a broken image or
         with frames of different sizes.
     """
-    config = config or DecodeConfig()
-    frames: list[np.ndarray] = []
-    limit = config.max_frames or np.inf
-    path, files = _frame_source(path)
-    if files is not None:
-        fps = config.folder_fps
-        for file in files:
-            _check_exists(file)
-            if len(frames) >= limit:
-                break
-            image = _read_image(file)
-            if frames and image.shape != frames[0].shape:
-                raise VideoError(file, f"frame size {image.shape[1]}x{image.shape[0]} differs from the "
-                                       f"first frame's {frames[0].shape[1]}x{frames[0].shape[0]}")
-            frames.append(image)
-    else:
-        cap = _open_capture(path)
-        try:
-            fps = cap.get(cv2.CAP_PROP_FPS) or config.folder_fps
-            while len(frames) < limit:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                if frame.ndim == 2:
-                    frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-                frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-        finally:
-            cap.release()
-        if not frames:
-            raise VideoError(path, "has no decodable frames")
-    return np.stack([_resize(f, config.max_side) for f in frames]), float(fps)
+    frames, fps = stream_frames(path, config)
+    return np.stack(list(frames)), fps

@@ -30,14 +30,16 @@ import shutil
 import socket
 import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-__all__ = ["stage_key", "StageCache", "CacheEntry", "CorruptEntry", "canonical_json"]
+__all__ = ["stage_key", "StageCache", "CacheEntry", "CorruptEntry", "EntryWriter", "ChunkReader", "canonical_json"]
 
 _MARKER = "anthrotap_complete"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
@@ -130,6 +132,49 @@ def _chunks(shape: tuple, dtype: np.dtype, target_bytes: int = 4 << 20) -> tuple
     return (min(rows, shape[0]),) + tuple(max(1, s) for s in shape[1:])
 
 
+class ChunkReader:
+    """Read-only view of a stored array that reads whole chunks along axis 0 and keeps the last
+    one: sequential ``reader[t]`` decompresses each chunk once; memory is one chunk.
+
+    Supports ``shape``, ``dtype``, ``ndim``, ``len``, ``reader[t]`` (int), ``reader[t0:t1]``
+    and, for anything else (or ``np.asarray``), the whole array.
+    """
+
+    def __init__(self, array: zarr.Array):
+        self._array = array
+        self.shape = tuple(array.shape)
+        self.dtype = np.dtype(array.dtype)
+        self.ndim = len(self.shape)
+        self._rows = int(array.chunks[0]) if self.ndim else 1
+        self._start, self._block = -1, None
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _chunk(self, t: int) -> np.ndarray:
+        start = (t // self._rows) * self._rows
+        if start != self._start:
+            self._block, self._start = self._array[start:start + self._rows], start
+        return self._block[t - start]
+
+    def __getitem__(self, key):
+        if isinstance(key, (int, np.integer)):
+            t = int(key) + (self.shape[0] if key < 0 else 0)
+            if not 0 <= t < self.shape[0]:
+                raise IndexError(f"index {key} out of range for length {self.shape[0]}")
+            return self._chunk(t)
+        if isinstance(key, tuple) and key and isinstance(key[0], (int, np.integer)):
+            return self[key[0]][key[1:]]
+        return self._array[key]
+
+    def __array__(self, dtype=None, copy=None):
+        whole = self._array[...]
+        return whole if dtype is None else whole.astype(dtype)
+
+    def __iter__(self):
+        return (self[t] for t in range(self.shape[0]))
+
+
 @dataclass
 class CacheEntry:
     """A committed entry, opened read-only."""
@@ -146,8 +191,60 @@ class CacheEntry:
     def array(self, name: str) -> np.ndarray:
         return self.group[name][...]
 
+    def lazy(self, name: str) -> ChunkReader:
+        """The array ``name`` read chunk by chunk on access (frames, flows: never loaded whole)."""
+        return ChunkReader(self.group[name])
+
     def arrays(self) -> dict:
         return {name: self.group[name][...] for name in self.group.array_keys()}
+
+
+class EntryWriter:
+    """The arrays and attributes of an entry being written (inside :meth:`StageCache.writing`).
+
+    ``write`` stores a whole array; ``append`` grows an array along axis 0 block by block
+    (buffered to whole chunks), so a stage can stream frames or flows without holding them.
+    """
+
+    def __init__(self, group: zarr.Group):
+        self.group = group
+        self.attrs: dict = {}
+        self._buffers: dict[str, list[np.ndarray]] = {}
+
+    def write(self, name: str, value, chunks: tuple | None = None) -> None:
+        value = np.asarray(value)
+        fill = np.nan if value.dtype.kind == "f" else 0
+        chunk = chunks or _chunks(value.shape, value.dtype)
+        arr = self.group.create_array(name, shape=value.shape, dtype=value.dtype, chunks=chunk or None,
+                                      fill_value=fill, compressors=[_COMPRESSOR])
+        if value.size:
+            arr[...] = value
+
+    def append(self, name: str, block) -> None:
+        """Add ``block`` (n, ...) at the end of array ``name`` (created by the first call)."""
+        block = np.asarray(block)
+        if name not in self._buffers:
+            fill = np.nan if block.dtype.kind == "f" else 0
+            rows = _chunks((1 << 30,) + block.shape[1:], block.dtype)[0] if block.ndim > 1 else 1 << 16
+            self.group.create_array(name, shape=(0,) + block.shape[1:], dtype=block.dtype,
+                                    chunks=(rows,) + tuple(max(1, s) for s in block.shape[1:]), fill_value=fill,
+                                    compressors=[_COMPRESSOR])
+            self._buffers[name] = []
+        buffer = self._buffers[name]
+        buffer.append(block)
+        arr = self.group[name]
+        if sum(len(b) for b in buffer) >= arr.chunks[0]:
+            self._flush(name)
+
+    def _flush(self, name: str) -> None:
+        buffer = self._buffers[name]
+        if buffer:
+            self.group[name].append(np.concatenate(buffer), axis=0)
+            buffer.clear()
+
+    def close(self) -> None:
+        for name in self._buffers:
+            self._flush(name)
 
 
 class StageCache:
@@ -249,37 +346,44 @@ class StageCache:
             os.replace(path, trash)  # out of sight atomically, then removed
             shutil.rmtree(trash, ignore_errors=True)
 
-    def put(self, stage: str, key: str, arrays: dict | None = None, attrs: dict | None = None,
-            chunks: dict | None = None) -> CacheEntry:
-        """Write and commit an entry atomically; returns the committed entry."""
-        arrays = {k: np.asarray(v) for k, v in (arrays or {}).items()}
-        attrs = json.loads(canonical_json(attrs or {}))
+    @contextmanager
+    def writing(self, stage: str, key: str) -> Iterator[EntryWriter]:
+        """Write an entry in staging and commit it atomically when the block ends without error
+        (nothing is committed otherwise). Afterwards :meth:`open` gives the committed entry."""
         staging = self.staging_dir / f"{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.zarr"
         try:
-            group = zarr.open_group(str(staging), mode="w")
-            for name, value in arrays.items():
-                fill = np.nan if value.dtype.kind == "f" else 0
-                chunk = (chunks or {}).get(name) or _chunks(value.shape, value.dtype)
-                arr = group.create_array(name, shape=value.shape, dtype=value.dtype, chunks=chunk or None,
-                                         fill_value=fill, compressors=[_COMPRESSOR])
-                if value.size:
-                    arr[...] = value
-            group.attrs["data"] = attrs
-            files = _file_checksums(staging)
-            group.attrs[_MARKER] = {"files": files, "stats": _file_stats(staging, files), "stage": stage, "key": key,
-                                    "written": time.time(),
-                                    "attrs_checksum": hashlib.sha256(canonical_json(attrs).encode()).hexdigest()}
-            final = self.path(stage, key)
-            final.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.rename(staging, final)
-            except OSError:
-                if not final.exists():
-                    raise
-                # another writer committed the same key first; equal keys mean equal contents
+            writer = EntryWriter(zarr.open_group(str(staging), mode="w"))
+            yield writer
+            writer.close()
+            self._commit(staging, writer, stage, key)
         finally:
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)
+
+    def _commit(self, staging: Path, writer: EntryWriter, stage: str, key: str) -> None:
+        attrs = json.loads(canonical_json(writer.attrs))
+        group = writer.group
+        group.attrs["data"] = attrs
+        files = _file_checksums(staging)
+        group.attrs[_MARKER] = {"files": files, "stats": _file_stats(staging, files), "stage": stage, "key": key,
+                                "written": time.time(),
+                                "attrs_checksum": hashlib.sha256(canonical_json(attrs).encode()).hexdigest()}
+        final = self.path(stage, key)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(staging, final)
+        except OSError:
+            if not final.exists():
+                raise
+            # another writer committed the same key first; equal keys mean equal contents
+
+    def put(self, stage: str, key: str, arrays: dict | None = None, attrs: dict | None = None,
+            chunks: dict | None = None) -> CacheEntry:
+        """Write and commit an entry atomically; returns the committed entry."""
+        with self.writing(stage, key) as out:
+            for name, value in (arrays or {}).items():
+                out.write(name, value, (chunks or {}).get(name))
+            out.attrs.update(attrs or {})
         return self.open(stage, key)
 
     def entries(self) -> list[dict]:

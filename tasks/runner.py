@@ -34,7 +34,7 @@ def _mark(stage: str, hit: bool) -> None:
 
 
 def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | str],
-              compute: Callable[[StageCache], tuple[dict, dict]], force: bool = False) -> StageRef:
+              compute: Callable, force: bool = False, streaming: bool = False) -> StageRef:
     """Return the committed entry for (stage, version, config, inputs), computing it if needed.
 
     ``config`` and ``inputs`` come from :func:`tasks.plan.stage_config` and
@@ -42,6 +42,9 @@ def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | 
 
     ``compute(cache)`` returns (arrays, attrs); it is called only on a miss (or when forced),
     and a corrupt committed entry counts as a miss (it is deleted and recomputed).
+    With ``streaming``, ``compute(cache, out)`` writes into an :class:`storage.EntryWriter`
+    instead (``out.append`` block by block, ``out.attrs``): frames and flows never sit whole in
+    memory. Either way the entry is committed only when ``compute`` returns.
     """
     cache = StageCache(cache_root)
     keys = {name: (ref.key if isinstance(ref, StageRef) else str(ref)) for name, ref in inputs.items()}
@@ -52,8 +55,12 @@ def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | 
         log.info("%s: cache hit %s", stage, key[:12])
         _mark(stage, True)
         return StageRef(stage=stage, key=key, hit=True, seconds=time.perf_counter() - start)
-    arrays, attrs = compute(cache)
-    cache.put(stage, key, arrays, attrs)
+    if streaming:
+        with cache.writing(stage, key) as out:
+            compute(cache, out)
+    else:
+        arrays, attrs = compute(cache)
+        cache.put(stage, key, arrays, attrs)
     seconds = time.perf_counter() - start
     log.info("%s: computed %s in %.2f s", stage, key[:12], seconds)
     _mark(stage, False)

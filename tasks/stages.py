@@ -9,12 +9,12 @@ from prefect.cache_policies import NO_CACHE
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.export import export_video_labels, safe_name, write_mesh_overlay_video
 from anthrotap.filtering import filter_tracks, training_visibility
-from anthrotap.flow import FLOW_STORAGE_STEP, compute_flows
+from anthrotap.flow import FLOW_STORAGE_STEP, iter_flows
 from anthrotap.mesh_recovery import mesh_arrays, meshes_from_arrays, recover_meshes
 from anthrotap.metrics import trajectory_complexity, trajectory_diversity
 from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
 from anthrotap.sources import VideoSource
-from anthrotap.video import DecodeConfig, read_frames
+from anthrotap.video import DecodeConfig, stream_frames
 
 from .plan import stage_config, stage_inputs
 from .refs import StageRef
@@ -29,13 +29,15 @@ def _keys(stage: str, refs: dict, config: AnnotateConfig) -> dict:
     return stage_inputs(stage, {name: ref.key for name, ref in refs.items()}, config, None)
 
 
-def _run(cache_root, stage, config: AnnotateConfig, refs: dict, compute, force) -> StageRef:
-    return run_stage(cache_root, stage, stage_config(stage, config), _keys(stage, refs, config), compute, force)
+def _run(cache_root, stage, config: AnnotateConfig, refs: dict, compute, force, streaming: bool = False) -> StageRef:
+    return run_stage(cache_root, stage, stage_config(stage, config), _keys(stage, refs, config), compute, force,
+                     streaming)
 
 
 def _frames(cache, ref: StageRef):
+    """The decoded frames, read from the cache chunk by chunk as a stage goes through them."""
     entry = open_input(cache, ref)
-    return entry.array("frames"), float(entry.attrs["fps"])
+    return entry.lazy("frames"), float(entry.attrs["fps"])
 
 
 def _meshes(cache, ref: StageRef, config: AnnotateConfig):
@@ -67,14 +69,16 @@ def _nanmedian(a) -> float | None:
 
 @task(name="decode", **_TASK)
 def decode(cache_root: str, source: VideoSource, config: DecodeConfig, force: bool = False) -> StageRef:
-    def compute(cache):
-        frames, fps = read_frames(source.decode_input, config)
-        return {"frames": frames}, {"fps": source.fps or fps, "source": source.name}
+    def compute(cache, out):
+        frames, fps = stream_frames(source.decode_input, config)
+        for frame in frames:  # one frame in memory at a time
+            out.append("frames", frame[None])
+        out.attrs.update(fps=source.fps or fps, source=source.name)
 
     # the root key is the content hash: what the video is, not where it lies
     cfg = AnnotateConfig(decode=config)
     return run_stage(cache_root, "decode", stage_config("decode", cfg, source), stage_inputs("decode", {}, cfg, source),
-                     compute, force)
+                     compute, force, streaming=True)
 
 
 @task(name="mesh_recovery", **_TASK)
@@ -116,13 +120,19 @@ def visibility(cache_root: str, meshes: StageRef, projected: StageRef, config: A
 
 @task(name="flow", **_TASK)
 def optical_flow(cache_root: str, decoded: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
-    def compute(cache):
+    def compute(cache, out):
         frames, _ = _frames(cache, decoded)
+        H, W = frames.shape[1:3]
+        empty = np.zeros((0, H, W, 2), np.float16)
+        out.append("forward", empty)  # a one-frame video has no pairs: empty arrays
+        out.append("backward", empty)
         # 1/64 px float16: far under the flow's own error, ~10x smaller on disk (docs/orchestration.md)
-        fwd, bwd = compute_flows(frames, config.flow, quantised=True)
-        return {"forward": fwd, "backward": bwd}, {"step_px": FLOW_STORAGE_STEP}
+        for fwd, bwd in iter_flows(frames, config.flow, quantised=True):  # pair by pair to disk
+            out.append("forward", fwd[None])
+            out.append("backward", bwd[None])
+        out.attrs["step_px"] = FLOW_STORAGE_STEP
 
-    return _run(cache_root, "flow", config, {"decode": decoded}, compute, force)
+    return _run(cache_root, "flow", config, {"decode": decoded}, compute, force, streaming=True)
 
 
 @task(name="filtering", **_TASK)
@@ -131,8 +141,8 @@ def filtering(cache_root: str, projected: StageRef, visible: StageRef, flows: St
     def compute(cache):
         p, v, f = (open_input(cache, r) for r in (projected, visible, flows))
         vis = v.array("visible")
-        result = filter_tracks(p.array("tracks"), p.array("tracked"), vis, f.array("forward"),  # float16 as stored
-                               f.array("backward"), config.filtering)
+        result = filter_tracks(p.array("tracks"), p.array("tracked"), vis, f.lazy("forward"),  # float16, pair by pair
+                               f.lazy("backward"), config.filtering)
         label = training_visibility(result, p.array("tracked"), vis)
         return {"reliable": result.reliable, "erroneous": result.erroneous, "ratio": result.ratio,
                 "keep": result.keep, "valid_transition": result.valid_transition, "label_visible": label}, {}

@@ -110,3 +110,37 @@ def test_gc_keeps_only_what_is_referenced(tmp_path):
         cache.put("s", key, {"x": np.zeros(2)})
     assert sorted(cache.gc({("s", "b")})) == [("s", "a"), ("s", "c")]
     assert [r["key"] for r in cache.entries()] == ["b"]
+
+
+def test_streamed_entry_equals_the_array_and_reads_chunk_by_chunk(tmp_path):
+    cache = StageCache(tmp_path)
+    frames = np.random.default_rng(0).integers(0, 255, (23, 360, 640, 3), dtype=np.uint8)
+    with cache.writing("decode", "s" * 64) as out:
+        for frame in frames:
+            out.append("frames", frame[None])
+        out.append("empty", np.zeros((0, 4), np.float16))
+        out.attrs["fps"] = 25.0
+    entry = cache.open("decode", "s" * 64, verify=True, full=True)
+    assert entry.attrs == {"fps": 25.0}
+    stored = entry.group["frames"]
+    assert stored.shape == frames.shape and 1 < stored.chunks[0] < len(frames)  # several chunks, several frames each
+    reader = entry.lazy("frames")
+    assert len(reader) == 23 and reader.dtype == np.uint8
+    for t in list(range(23)) + [-1, 5, 0]:
+        np.testing.assert_array_equal(reader[t], frames[t])
+    np.testing.assert_array_equal(reader[3:9], frames[3:9])
+    np.testing.assert_array_equal(reader[7, 10:20, 5], frames[7, 10:20, 5])
+    np.testing.assert_array_equal(np.asarray(reader), frames)
+    with pytest.raises(IndexError):
+        reader[23]
+    assert entry.group["empty"].shape == (0, 4)
+
+
+def test_a_failing_streamed_write_commits_nothing(tmp_path):
+    cache = StageCache(tmp_path)
+    with pytest.raises(RuntimeError, match="decoder died"):
+        with cache.writing("decode", "f" * 64) as out:
+            out.append("frames", np.zeros((3, 8, 8, 3), np.uint8))
+            raise RuntimeError("decoder died")
+    assert not cache.exists("decode", "f" * 64)
+    assert list(cache.staging_dir.iterdir()) == []
