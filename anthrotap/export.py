@@ -6,8 +6,11 @@ point is occluded or filtered out; conversion happens only here.
 """
 
 import contextlib
+import glob
+import os
 import pickle
 import re
+import uuid
 from pathlib import Path
 
 import cv2
@@ -52,16 +55,36 @@ class ExportConfig(BaseModel):
 
 @contextlib.contextmanager
 def _staged(path):
-    """Yield a temporary sibling of ``path`` (same suffix) that replaces ``path`` only when the
-    block succeeds, so readers never see a partial file; a failed write leaves no temporary."""
+    """Yield a temporary sibling of ``path`` (same suffix, unique to this writer) that replaces
+    ``path`` only when the block succeeds, so readers never see a partial file and concurrent
+    writers of one output never share a temporary; a failed write leaves no temporary, and
+    temporaries of writers that were killed are removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".partial" + path.suffix)
+    _remove_dead_partials(path)
+    tmp = path.with_name(f"{path.stem}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}{path.suffix}")
     try:
         yield tmp
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _remove_dead_partials(path: Path) -> None:
+    for item in path.parent.glob(f"{glob.escape(path.stem)}.partial-*{path.suffix}"):
+        pid = item.name[len(path.stem) + len(".partial-"):].split("-")[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            item.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def select_trainable_tracks(label_visible, min_visible_frames: int = 4) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Content-addressed cache of stage results in Zarr (see :mod:`storage.cache`)."""
 
-from .cache import CacheEntry, ChunkReader, CorruptEntry, EntryWriter, StageCache, stage_key
+from .cache import CacheEntry, CacheFull, ChunkReader, CorruptEntry, EntryWriter, StageCache, stage_key
 
-__all__ = ["CacheEntry", "ChunkReader", "CorruptEntry", "EntryWriter", "StageCache", "stage_key"]
+__all__ = ["CacheEntry", "CacheFull", "ChunkReader", "CorruptEntry", "EntryWriter", "StageCache", "stage_key"]

@@ -23,6 +23,7 @@ The root is a local directory. Object stores (fsspec URLs) would replace the ren
 "write the marker last" and are left for the scale-out issue.
 """
 
+import errno
 import hashlib
 import json
 import os
@@ -39,13 +40,25 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-__all__ = ["stage_key", "StageCache", "CacheEntry", "CorruptEntry", "EntryWriter", "ChunkReader", "canonical_json"]
+__all__ = ["stage_key", "StageCache", "CacheEntry", "CacheFull", "CorruptEntry", "EntryWriter", "ChunkReader", "canonical_json"]
 
 _MARKER = "anthrotap_complete"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
 
 
 _HOST = socket.gethostname().replace("-", "_")
+
+#: Fault injection for the crash tests: ``ANTHROTAP_FAILPOINT=<stage>:<point>`` makes this process
+#: SIGKILL itself when writing that stage's entry reaches the point: ``written`` (every array in
+#: staging, no completion marker) or ``marked`` (marker written, not yet renamed into place).
+FAILPOINT_ENV = "ANTHROTAP_FAILPOINT"
+
+
+def _failpoint(stage: str, point: str) -> None:
+    if os.environ.get(FAILPOINT_ENV) == f"{stage}:{point}":
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _staging_owner(name: str) -> tuple[str, int] | None:
@@ -84,6 +97,11 @@ def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
         return _file_stats(group_dir, stats) == {rel: list(v) for rel, v in stats.items()}
     except FileNotFoundError:
         return False
+
+
+class CacheFull(OSError):
+    """The cache's file system ran out of space (or quota) while an entry was written; nothing
+    of that entry was committed and earlier entries are untouched."""
 
 
 class CorruptEntry(Exception):
@@ -355,7 +373,14 @@ class StageCache:
             writer = EntryWriter(zarr.open_group(str(staging), mode="w"))
             yield writer
             writer.close()
+            _failpoint(stage, "written")
             self._commit(staging, writer, stage, key)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            raise CacheFull(exc.errno, f"no space left on the cache file system at {self.root} while writing "
+                                       f"stage {stage!r}: nothing of it was committed and finished stages are "
+                                       f"kept; free space and re-run to resume") from exc
         finally:
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)
@@ -370,6 +395,7 @@ class StageCache:
                                 "attrs_checksum": hashlib.sha256(canonical_json(attrs).encode()).hexdigest()}
         final = self.path(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
+        _failpoint(stage, "marked")
         try:
             os.rename(staging, final)
         except OSError:

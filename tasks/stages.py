@@ -2,6 +2,9 @@
 metrics, export. Each is a thin wrapper: key -> cache hit, or read inputs, call :mod:`anthrotap`,
 write the result."""
 
+import os
+import uuid
+
 import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
@@ -57,7 +60,7 @@ def _mark_written(path, key: str) -> None:
     from pathlib import Path
 
     side = Path(str(path) + ".key")
-    tmp = side.with_name(side.name + ".part")
+    tmp = side.with_name(f"{side.name}.part-{os.getpid()}-{uuid.uuid4().hex[:8]}")  # unique per writer
     tmp.write_text(key)
     tmp.replace(side)
 

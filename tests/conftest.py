@@ -22,3 +22,27 @@ def sample_video():
     path = Path(__file__).resolve().parent.parent / "data" / "samples" / "sports2d_demo.mp4"
     assert path.is_file(), f"{path} missing: run scripts/setup.sh (it extracts the clip from the sports2d wheel)"
     return path
+
+
+@pytest.fixture(scope="session")
+def server():
+    """A real Prefect server (Prefect's test harness, SQLite) for the flow tests; yields its API URL."""
+    import os
+
+    os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+    os.environ["DO_NOT_TRACK"] = "1"
+    from prefect.settings import get_current_settings
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield get_current_settings().api.url
+
+
+@pytest.fixture(scope="session")
+def clip(sample_video, tmp_path_factory):
+    """The first 24 frames of the real clip at 320 px as a small file (fast stages)."""
+    from anthrotap.export import write_video
+    from anthrotap.video import DecodeConfig, read_frames
+
+    frames, fps = read_frames(sample_video, DecodeConfig(max_frames=24, max_side=320))
+    return write_video(tmp_path_factory.mktemp("clip") / "clip.mp4", frames, fps)

@@ -17,34 +17,12 @@ import pytest
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.export import load_training_npy
 from anthrotap.filtering import FilterParams
-from anthrotap.video import DecodeConfig
 from storage import StageCache
 
 pytestmark = pytest.mark.slow
 
 UPSTREAM = ("decode", "mesh_recovery", "projection", "visibility", "flow")
 DOWNSTREAM = ("filtering", "metrics", "export")
-
-
-@pytest.fixture(scope="module")
-def server():
-    os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
-    os.environ["DO_NOT_TRACK"] = "1"
-    from prefect.settings import get_current_settings
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield get_current_settings().api.url
-
-
-@pytest.fixture(scope="module")
-def clip(sample_video, tmp_path_factory):
-    """The first 24 frames of the real clip as a small file (fast stages)."""
-    from anthrotap.export import write_video
-    from anthrotap.video import read_frames
-
-    frames, fps = read_frames(sample_video, DecodeConfig(max_frames=24, max_side=320))
-    return write_video(tmp_path_factory.mktemp("clip") / "clip.mp4", frames, fps)
 
 
 def _params(clip, tmp_path, **config):

@@ -1,0 +1,125 @@
+"""Faults a long dataset run must survive (real processes, the real Prefect server, Zarr on disk).
+
+A CLI run is SIGKILLed while it writes each stage in turn (``ANTHROTAP_FAILPOINT`` makes the
+process kill itself at that exact point); two runs share one cache at once; the cache root is a
+tiny tmpfs that fills up. Each time: nothing partial is committed, every committed entry
+verifies, and a re-run computes only what is missing.
+"""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from anthrotap.export import load_training_npy
+from storage import StageCache
+from storage.cache import FAILPOINT_ENV
+
+pytestmark = pytest.mark.slow
+
+STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export")
+
+
+def _params(clip, tmp_path, cache_root=None):
+    from flows.annotate import AnnotateParameters
+
+    return AnnotateParameters(inputs=[str(clip)], output_root=str(tmp_path / "out"),
+                              cache_root=str(cache_root or tmp_path / "cache"))
+
+
+def _cli(params, server, extra_env=None, wait=True):
+    env = {**os.environ, "PREFECT_API_URL": server, **(extra_env or {})}
+    cmd = [sys.executable, "-m", "anthrotap.cli", "annotate", *params.inputs, "--out", params.output_root,
+           "--cache", params.cache_root]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if wait:
+        proc.out, proc.err = proc.communicate(timeout=300)
+    return proc
+
+
+def _committed(cache: StageCache) -> dict:
+    rows = {r["stage"]: r for r in cache.entries()}
+    assert all(r["complete"] and cache.verify(r["stage"], r["key"], full=True) for r in rows.values())
+    return rows
+
+
+def _labels_are_sound(params):
+    from pathlib import Path
+
+    labels = list((Path(params.output_root) / "labels").glob("*.npy"))
+    assert labels
+    for path in labels:
+        record = load_training_npy(path)
+        assert np.isfinite(record["tracks"]).all()
+
+
+@pytest.mark.parametrize("stage, point", [(s, "written") for s in STAGES] + [("flow", "marked")])
+def test_run_killed_while_writing_each_stage_resumes(server, clip, tmp_path, stage, point):
+    from flows.annotate import annotate
+
+    params = _params(clip, tmp_path)
+    killed = _cli(params, server, {FAILPOINT_ENV: f"{stage}:{point}"})
+    assert killed.returncode == -9, killed.err[-2000:]
+    cache = StageCache(params.cache_root)
+    before = _committed(cache)  # what was committed before the kill is intact
+    assert stage not in before
+    assert any(p.name.startswith(f"{stage}-") for p in cache.staging_dir.iterdir())  # its half-done write
+    resumed = annotate(params)
+    hits = resumed["videos"][0]["cache_hit"]
+    assert {s for s, hit in hits.items() if hit} == set(before)  # only the unfinished stages ran
+    after = _committed(cache)
+    assert set(after) == set(STAGES) and all(after[s]["key"] == before[s]["key"] for s in before)
+    assert not any(cache.staging_dir.iterdir())  # the killed writer's staging was removed
+    _labels_are_sound(params)
+
+
+def test_two_runs_at_once_on_the_same_videos_and_cache(server, clip, tmp_path):
+    from flows.annotate import annotate
+
+    params = _params(clip, tmp_path)
+    runs = [_cli(params, server, wait=False) for _ in range(2)]
+    for run in runs:
+        run.out, run.err = run.communicate(timeout=300)
+        assert run.returncode == 0, run.err[-2000:]
+    cache = StageCache(params.cache_root)
+    entries = _committed(cache)
+    assert sorted(entries) == sorted(STAGES) and len(cache.entries()) == len(STAGES)  # one entry per key
+    assert not any(cache.staging_dir.iterdir())
+    _labels_are_sound(params)
+    assert not list((tmp_path / "out").rglob("*.partial-*"))  # no writer's temporary left behind
+    again = annotate(params)
+    assert all(again["videos"][0]["cache_hit"].values())
+
+
+@pytest.fixture
+def small_fs(tmp_path):
+    """A 3.8 MB tmpfs (root only): room for the clip's decoded frames (~3.2 MB), not for every stage."""
+    mount = tmp_path / "tmpfs"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3800k", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=False)
+
+
+def test_a_full_cache_disk_fails_clearly_keeps_earlier_entries_and_resumes(server, clip, tmp_path, small_fs):
+    from flows.annotate import annotate
+
+    params = _params(clip, tmp_path, cache_root=small_fs / "cache")
+    full = annotate(params)
+    assert full["videos"] == [] and len(full["failed"]) == 1
+    error = full["failed"][0]["error"]
+    assert "no space left" in error.lower() and str(small_fs) in error, error
+    cache = StageCache(params.cache_root)
+    before = _committed(cache)
+    assert before and set(before) != set(STAGES)
+    assert not any(cache.staging_dir.iterdir())  # the failed write left nothing behind
+    subprocess.run(["mount", "-o", "remount,size=64m", str(small_fs)], check=True)  # space freed
+    resumed = annotate(params)
+    hits = resumed["videos"][0]["cache_hit"]
+    assert {s for s, hit in hits.items() if hit} == set(before)
+    assert set(_committed(cache)) == set(STAGES)
+    _labels_are_sound(params)
