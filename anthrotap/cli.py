@@ -1,5 +1,6 @@
 """Command-line interface: ``anthrotap prepare | demo | annotate | convert-hmr``."""
 
+import contextlib
 import logging
 from pathlib import Path
 
@@ -67,27 +68,14 @@ def annotate(
     force: list[str] = typer.Option(None, help="recompute this stage even if cached (repeatable)"),
 ) -> None:
     """Run the Prefect flow ``annotate`` on videos without a deployment (progress bar per video)."""
-    import json
     import os
 
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
-    from .annotate import AnnotateConfig
     from .sources import discover_inputs, discover_letsdance
 
-    data = json.loads(config.read_text()) if config else {}
-    cfg = AnnotateConfig(**data)
-    updates = {}
-    if backend or precomputed or smpl_model:
-        updates["mesh_recovery"] = cfg.mesh_recovery.model_copy(update={k: v for k, v in {
-            "backend": backend, "precomputed_path": precomputed, "smpl_model_path": smpl_model}.items() if v})
-    if max_side or max_frames:
-        updates["decode"] = cfg.decode.model_copy(update={k: v for k, v in {
-            "max_side": max_side, "max_frames": max_frames}.items() if v})
-    if tau_dist is not None or tau_ratio is not None:
-        updates["filtering"] = cfg.filtering.model_copy(update={k: v for k, v in {
-            "tau_dist": tau_dist, "tau_ratio": tau_ratio}.items() if v is not None})
-    cfg = AnnotateConfig(**{**cfg.model_dump(), **{k: v.model_dump() for k, v in updates.items()}})
+    with _settings_errors(config):
+        cfg = _annotate_config(config, backend, precomputed, smpl_model, max_side, max_frames, tau_dist, tau_ratio)
     sources = discover_inputs([str(p) for p in paths or []])
     if letsdance:
         sources += discover_letsdance(letsdance)[0]
@@ -230,6 +218,46 @@ def cache_gc(
     for stage, key in doomed:
         typer.echo(f"{'would delete' if dry_run else 'deleted'} {stage}/{key}")
     typer.echo(f"{'would keep' if dry_run else 'kept'} {len(keep & {(r['stage'], r['key']) for r in store.entries()})} entries")
+
+
+@contextlib.contextmanager
+def _settings_errors(config_file):
+    """Invalid settings end the command with one line per bad field (exit 2), not a traceback."""
+    import json
+
+    from pydantic import ValidationError
+
+    try:
+        yield
+    except json.JSONDecodeError as exc:
+        typer.echo(f"error: {config_file}: not valid JSON ({exc})", err=True)
+        raise typer.Exit(2)
+    except ValidationError as exc:
+        where = f" in {config_file}" if config_file else ""
+        for err in exc.errors():
+            field = ".".join(str(part) for part in err["loc"])
+            typer.echo(f"error: invalid setting{where}: {field}: {err['msg']}", err=True)
+        raise typer.Exit(2)
+
+
+def _annotate_config(config, backend, precomputed, smpl_model, max_side, max_frames, tau_dist, tau_ratio):
+    """AnnotateConfig from a JSON file and the command-line overrides (validated together)."""
+    import json
+
+    from .annotate import AnnotateConfig
+
+    cfg = AnnotateConfig(**(json.loads(config.read_text()) if config else {}))
+    updates = {}
+    if backend or precomputed or smpl_model:
+        updates["mesh_recovery"] = cfg.mesh_recovery.model_copy(update={k: v for k, v in {
+            "backend": backend, "precomputed_path": precomputed, "smpl_model_path": smpl_model}.items() if v})
+    if max_side or max_frames:
+        updates["decode"] = cfg.decode.model_copy(update={k: v for k, v in {
+            "max_side": max_side, "max_frames": max_frames}.items() if v})
+    if tau_dist is not None or tau_ratio is not None:
+        updates["filtering"] = cfg.filtering.model_copy(update={k: v for k, v in {
+            "tau_dist": tau_dist, "tau_ratio": tau_ratio}.items() if v is not None})
+    return AnnotateConfig(**{**cfg.model_dump(), **{k: v.model_dump() for k, v in updates.items()}})
 
 
 if __name__ == "__main__":

@@ -13,8 +13,9 @@ frame t+1. For every transition:
 
 A transition exists only where the point is tracked at t and t+1; ``e`` and ``c`` are False where
 it does not. Per track, R = sum(e * v_t * c) / (sum(v_t * c) + eps_ratio) over existing
-transitions; the track is rejected iff R > tau_ratio. In kept tracks, transitions with e = 1 are
-invalid for training.
+transitions; the track is rejected iff R > tau_ratio, or (our addition, ``min_checked``) if fewer
+than ``min_checked`` of its visible transitions have reliable flow, since then nothing confirmed
+it. In kept tracks, transitions with e = 1 are invalid for training.
 """
 
 from typing import NamedTuple
@@ -38,6 +39,9 @@ class FilterParams(BaseModel):
     tau_ratio: float = Field(0.5, ge=0, le=1, description="largest share of erroneous transitions in a kept track")
     eps_norm: float = Field(0.5, gt=0, description="added to the shorter displacement length, pixels")
     eps_ratio: float = Field(1e-6, gt=0, description="stabiliser of the ratio R")
+    min_checked: int = Field(1, ge=0, description="fewest visible transitions with reliable flow a kept track needs "
+                                                  "(0: the paper's rule alone, which keeps a track the flow never "
+                                                  "checked, e.g. on a garbage video, since R = 0 there)")
 
 
 class FilterResult(NamedTuple):
@@ -46,7 +50,7 @@ class FilterResult(NamedTuple):
     reliable: np.ndarray  #: (N, T-1) bool, c: the flow at the point passes forward-backward check
     erroneous: np.ndarray  #: (N, T-1) bool, e: mesh motion disagrees with the flow
     ratio: np.ndarray  #: (N,) float64, R: share of erroneous visible, reliable transitions
-    keep: np.ndarray  #: (N,) bool, R <= tau_ratio
+    keep: np.ndarray  #: (N,) bool, R <= tau_ratio and at least ``min_checked`` checked transitions
     valid_transition: np.ndarray  #: (N, T-1) bool, existing transition of a kept track with e = 0
     exists: np.ndarray  #: (N, T-1) bool, tracked at t and t+1
 
@@ -101,7 +105,7 @@ def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterPa
 
     counted = exists & visible[:, :-1] & reliable
     ratio = (erroneous & counted).sum(axis=1) / (counted.sum(axis=1) + params.eps_ratio)
-    keep = ratio <= params.tau_ratio
+    keep = (ratio <= params.tau_ratio) & (counted.sum(axis=1) >= params.min_checked)
     valid = exists & keep[:, None] & ~erroneous
     return FilterResult(reliable, erroneous, ratio, keep, valid, exists)
 

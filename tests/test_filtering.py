@@ -69,11 +69,35 @@ def test_inconsistent_flow_is_unreliable_and_not_counted():
     bwd = np.zeros_like(fwd)  # forward-backward check fails: ||xi + zeta|| = ||(2, 1)||
     track = moving_track(T)
     track[2:] += 10.0  # mesh jumps: erroneous, but the flow cannot be trusted there
-    r = run(track[None], fwd, bwd)
+    r = run(track[None], fwd, bwd, min_checked=0)  # the paper's rule alone
     assert not r.reliable.any()
     assert r.erroneous[0, 1]
     assert r.ratio[0] == 0.0 and r.keep[0]
     assert not r.valid_transition[0, 1]  # an erroneous transition stays invalid in a kept track
+    assert not run(track[None], fwd, bwd).keep[0]  # by default a track the flow never checked is dropped
+
+
+def test_garbage_video_yields_no_kept_or_exported_tracks(body):
+    """True meshes over a video of noise: the flow confirms nothing, so nothing is kept or exported.
+    (Over a blank video, still points agree with the zero flow and pass: the flow check cannot
+    tell texture-less frames; no detector finds people there, so only precomputed meshes can.)"""
+    from anthrotap.export import select_trainable_tracks
+    from anthrotap.filtering import training_visibility
+    from anthrotap.flow import compute_flows
+    from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
+    from anthrotap.synth import SceneConfig, generate_scene
+
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=20, seed=4), body)
+    ids = sample_track_vertices(body.rest_vertices)
+    tracked = np.ones(scene.vertices.shape[:2], bool)
+    p = project_tracks(scene.vertices, tracked, ids, scene.intrinsics)
+    vis = visibility_sequence(scene.vertices, tracked, scene.faces, ids) & p.in_view
+    rng = np.random.default_rng(0)
+    fwd, bwd = compute_flows(rng.integers(0, 255, (20, 360, 640, 3), dtype=np.uint8))  # new noise each frame
+    r = filter_tracks(p.tracks, p.tracked, vis, fwd, bwd)
+    assert r.keep.mean() <= 0.05, r.keep.mean()
+    assert not select_trainable_tracks(training_visibility(r, p.tracked, vis)).any()
+    assert run(p.tracks, fwd, bwd, p.tracked, vis, min_checked=0).keep.mean() > 0.5  # the paper's rule alone keeps most
 
 
 def test_delta_cons_threshold():

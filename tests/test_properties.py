@@ -36,7 +36,8 @@ def test_filter_never_keeps_an_erroneous_or_missing_transition(scene):
     assert not (r.valid_transition & r.erroneous).any()
     assert not (r.valid_transition & ~r.keep[:, None]).any()
     assert not (r.valid_transition & ~(tracked[:, :-1] & tracked[:, 1:])).any()
-    assert (r.keep == (r.ratio <= params.tau_ratio)).all()
+    checked = (r.exists & vis[:, :-1] & r.reliable).sum(axis=1)
+    assert (r.keep == ((r.ratio <= params.tau_ratio) & (checked >= params.min_checked))).all()
 
 
 @SETTINGS
