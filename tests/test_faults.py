@@ -123,3 +123,69 @@ def test_a_full_cache_disk_fails_clearly_keeps_earlier_entries_and_resumes(serve
     assert {s for s, hit in hits.items() if hit} == set(before)
     assert set(_committed(cache)) == set(STAGES)
     _labels_are_sound(params)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_prefect_server_restart_during_a_run(clip, tmp_path):
+    """A real server (its own SQLite) is stopped mid-run and started again: the run goes on (the
+    client retries), its flow runs end Completed on the restarted server, and a re-run is all
+    cache hits."""
+    import signal
+    import time
+    import urllib.request
+
+    port = _free_port()
+    api = f"http://127.0.0.1:{port}/api"
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect"), "PREFECT_API_URL": api,
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1"}
+    prefect = os.path.join(os.path.dirname(sys.executable), "prefect")
+    log = open(tmp_path / "server.log", "a")
+
+    def start_server():
+        proc = subprocess.Popen([prefect, "server", "start", "--host", "127.0.0.1", "--port", str(port)], env=env,
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        for _ in range(240):
+            try:
+                urllib.request.urlopen(api + "/health", timeout=2)
+                return proc
+            except OSError:
+                time.sleep(0.5)
+        raise AssertionError(f"Prefect server did not start: {(tmp_path / 'server.log').read_text()[-2000:]}")
+
+    def stop_server(proc):
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
+
+    server = start_server()
+    try:
+        params = _params(clip, tmp_path)
+        run = _cli(params, api, {"PREFECT_HOME": env["PREFECT_HOME"]}, wait=False)
+        decoded = tmp_path / "cache" / "entries" / "decode"
+        deadline = time.time() + 180
+        while time.time() < deadline and not (decoded.is_dir() and any(decoded.iterdir())):
+            time.sleep(0.05)
+        stop_server(server)  # mid-run: mesh recovery and flow are running
+        time.sleep(3)
+        server = start_server()
+        run.out, run.err = run.communicate(timeout=300)
+        assert run.returncode == 0, run.err[-2000:]
+        cache = StageCache(params.cache_root)
+        assert set(_committed(cache)) == set(STAGES)
+        from prefect.client.orchestration import get_client
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        with temporary_settings({PREFECT_API_URL: api}), get_client(sync_client=True) as client:
+            states = {r.name: r.state.type.value for r in client.read_flow_runs()}
+        assert states and set(states.values()) == {"COMPLETED"}, states
+        again = _cli(params, api, {"PREFECT_HOME": env["PREFECT_HOME"]})
+        assert again.returncode == 0 and "8/8 stages cached" in again.out, again.out + again.err[-1000:]
+    finally:
+        stop_server(server)
+        log.close()
