@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ._checks import as_array, as_frames
+from ._process import process_alive
 from .errors import InputError
 
 __all__ = [
@@ -73,18 +74,8 @@ def _staged(path):
 def _remove_dead_partials(path: Path) -> None:
     for item in path.parent.glob(f"{glob.escape(path.stem)}.partial-*{path.suffix}"):
         pid = item.name[len(path.stem) + len(".partial-"):].split("-")[0]
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not process_alive(int(pid)):
             item.unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def select_trainable_tracks(label_visible, min_visible_frames: int = 4) -> np.ndarray:

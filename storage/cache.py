@@ -40,6 +40,8 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
+from anthrotap._process import process_alive
+
 __all__ = ["stage_key", "StageCache", "CacheEntry", "CacheFull", "CorruptEntry", "EntryWriter", "ChunkReader", "canonical_json"]
 
 _MARKER = "anthrotap_complete"
@@ -67,16 +69,6 @@ def _staging_owner(name: str) -> tuple[str, int] | None:
     if len(parts) < 5 or not parts[-2].isdigit():
         return None
     return parts[-3], int(parts[-2])
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _file_stats(group_dir: Path, files) -> dict[str, list[int]]:
@@ -285,7 +277,7 @@ class StageCache:
         now = time.time()
         for item in self.staging_dir.iterdir():
             owner = _staging_owner(item.name)
-            dead = owner is not None and owner[0] == _HOST and not _alive(owner[1])
+            dead = owner is not None and owner[0] == _HOST and not process_alive(owner[1])
             try:
                 old = now - item.stat().st_mtime >= older_than_s
             except FileNotFoundError:
