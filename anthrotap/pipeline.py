@@ -18,7 +18,8 @@ from .camera import Intrinsics, in_image, project
 from .filtering import FilterParams, FilterResult, filter_tracks, training_visibility
 from .flow import FlowConfig, compute_flows
 from .posed_vertices import vertex_windows
-from .visibility import DEFAULT_EPS_HIT, visible
+from .embree_occlusion import OcclusionScene
+from .visibility import DEFAULT_EPS_HIT, NEAR_Z, visible
 
 __all__ = [
     "TrackConfig",
@@ -47,8 +48,10 @@ class VisibilityConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     eps_hit: float = Field(DEFAULT_EPS_HIT, ge=0, description="hits this close (m) to the vertex do not occlude it")
-    backend: Literal["embree", "torch"] = "embree"
+    backend: Literal["embree", "torch"] = Field("embree", description="embree: BVH refitted frame to frame "
+                                                "(anthrotap.embree_occlusion); torch: exact tiled Moller-Trumbore")
     device: str = Field("cpu", description="torch backend device")
+    threads: int = Field(0, ge=0, description="embree query threads (0: every core)")
 
 
 class ProjectedTracks(NamedTuple):
@@ -127,6 +130,14 @@ def visibility_sequence(people_vertices, tracked, faces, vertex_ids, config: Vis
     ids = as_array(vertex_ids, "vertex_ids", "Q", dims).astype(np.int64)
     P, T, Q = dims["P"], dims["T"], dims["Q"]
     out = np.zeros((P, Q, T), bool)
+    if config.backend == "embree":  # one scene for the whole video: vertices move, the BVH is refitted
+        with OcclusionScene(faces, P, dims["V"], threads=config.threads or None) as scene:
+            for t in range(T):
+                present = np.flatnonzero(tracked[:, t])
+                if present.size:
+                    out[present, :, t] = _visible_in_scene(scene, verts[:, t], tracked[:, t], present, ids,
+                                                           config.eps_hit, t)
+        return out.reshape(P * Q, T)
     for t in range(T):  # one frame's scene at a time
         present = np.flatnonzero(tracked[:, t])
         if present.size == 0:
@@ -134,6 +145,20 @@ def visibility_sequence(people_vertices, tracked, faces, vertex_ids, config: Vis
         out[present, :, t] = visible(verts[present, t], faces, eps_hit=config.eps_hit, backend=config.backend,
                                      device=config.device, query_indices=ids)
     return out.reshape(P * Q, T)
+
+
+def _visible_in_scene(scene: OcclusionScene, frame_vertices, present_mask, present, ids, eps_hit: float,
+                      t: int) -> np.ndarray:
+    """(len(present), Q) visibility of the query vertices of the present people in one frame."""
+    frame = np.asarray(frame_vertices)
+    if not np.isfinite(frame[present]).all():
+        raise ValueError(f"people_vertices: frame {t} has NaN or infinite vertices of a tracked person")
+    scene.update(frame, present_mask)
+    points = frame[present][:, ids].reshape(-1, 3).astype(np.float64)
+    front = points[:, 2] > NEAR_Z
+    vis = np.zeros(len(points), bool)
+    vis[front] = ~scene.occluded(points[front], eps_hit)
+    return vis.reshape(len(present), len(ids))
 
 
 def annotate_meshes(people_vertices, tracked, faces, intrinsics: Intrinsics, vertex_ids, frames=None, flows=None,

@@ -11,6 +11,8 @@ Backends
 ``"embree"`` (default)
     embreex (the Embree binding trimesh uses): one BVH over the frame's indexed triangle mesh,
     first hit per unit ray (float32; agrees with the exact float64 torch backend on >= 99.99%).
+    Over a video, :func:`anthrotap.pipeline.visibility_sequence` keeps one Embree scene and
+    refits its BVH frame to frame instead (:mod:`anthrotap.embree_occlusion`, same float32 test).
 ``"torch"``
     Exact Moller-Trumbore in torch on CPU or GPU. All rays share the camera centre, so a ray
     through image-plane point (x/z, y/z) can only hit triangles whose image-plane bounding box
@@ -26,12 +28,12 @@ import numpy as np
 
 from ._checks import as_array
 
-__all__ = ["visible", "DEFAULT_EPS_HIT"]
+__all__ = ["visible", "DEFAULT_EPS_HIT", "NEAR_Z"]
 
 #: Default tolerance (metres): hits closer than this to the target vertex do not occlude it.
 DEFAULT_EPS_HIT = 1e-4
 #: Vertices and triangle corners with z at or below this (metres) count as behind the camera.
-_NEAR_Z = 1e-6
+NEAR_Z = 1e-6
 #: Largest ray x triangle block evaluated at once by the torch backend.
 _MAX_PAIRS_PER_BLOCK = 1 << 22
 
@@ -104,7 +106,7 @@ def visible(
         blocked = _blocked_torch(points, triangles, eps_hit, device=device, tiles=tiles, dtype=dtype)
     else:
         raise ValueError(f"backend: expected 'embree' or 'torch', got {backend!r}")
-    in_front = points[:, 2] > _NEAR_Z
+    in_front = points[:, 2] > NEAR_Z
     return (in_front & ~blocked).reshape(P, -1)
 
 
@@ -119,7 +121,7 @@ def _blocked_embree(points: np.ndarray, vertices: np.ndarray, index: np.ndarray,
 
     M = len(points)
     blocked = np.zeros(M, bool)
-    query = np.flatnonzero(points[:, 2] > _NEAR_Z)
+    query = np.flatnonzero(points[:, 2] > NEAR_Z)
     if query.size == 0 or len(index) == 0:
         return blocked
     scene = rtcore_scene.EmbreeScene()
@@ -144,7 +146,7 @@ def _blocked_torch(points, triangles, eps_hit, device="cpu", tiles=32, dtype="fl
     tdtype = {"float64": torch.float64, "float32": torch.float32}[dtype]
     M = len(points)
     blocked = np.zeros(M, bool)
-    query = np.flatnonzero(points[:, 2] > _NEAR_Z)
+    query = np.flatnonzero(points[:, 2] > NEAR_Z)
     if query.size == 0 or len(triangles) == 0:
         return blocked
     q = points[query]
@@ -153,7 +155,7 @@ def _blocked_torch(points, triangles, eps_hit, device="cpu", tiles=32, dtype="fl
     lo = ray_ab.min(axis=0)
     size = np.maximum((ray_ab.max(axis=0) - lo) / tiles, 1e-12)
 
-    front = (triangles[:, :, 2] > _NEAR_Z).all(axis=1)
+    front = (triangles[:, :, 2] > NEAR_Z).all(axis=1)
     tri_front = np.flatnonzero(front)
     tri_any = np.flatnonzero(~front)  # reach behind the camera: test against every ray
     tri_ab = triangles[tri_front, :, :2] / triangles[tri_front, :, 2:3]
