@@ -64,7 +64,7 @@ class FitConfig(BaseModel):
     weight_smooth_transl: float = Field(2.0, ge=0, description="per cm^2 of second difference")
     weight_smooth_pose: float = Field(200.0, ge=0, description="per rad^2 of second difference")
     fit_shape: bool = True
-    shape_iterations: int = Field(50, ge=0, description="the shape is optimised in the first steps only, then frozen")
+    shape_iterations: int = Field(10, ge=0, description="the shape is optimised in the first steps only, then frozen")
     min_keypoints: int = Field(6, ge=1, description="frames with fewer confident keypoints are flagged")
     min_confidence: float = Field(0.5, ge=0, le=1, description="confident keypoint threshold (counts, residuals)")
     max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")

@@ -77,14 +77,15 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     root, cfg, force = params.cache_root, params.config, set(params.force)
     call = (lambda t: t.fn) if inline else (lambda t: t)
     d = call(decode)(root, source, cfg.decode, "decode" in force)
-    if inline:
-        fl = optical_flow.fn(root, d, cfg, "flow" in force)
-    else:
+    beside = not inline and params.concurrency > 1
+    if beside:
         flows = optical_flow.submit(root, d, cfg, "flow" in force)  # runs beside mesh recovery
+    else:
+        fl = call(optical_flow)(root, d, cfg, "flow" in force)
     m = call(mesh_recovery)(root, d, cfg, "mesh_recovery" in force)
     p = call(projection)(root, m, cfg, "projection" in force)
     v = call(visibility)(root, m, p, cfg, "visibility" in force)
-    if not inline:
+    if beside:
         fl = flows.result()
     f = call(filtering)(root, p, v, fl, cfg, "filtering" in force)
     mt = call(metrics)(root, d, m, p, f, "metrics" in force)
