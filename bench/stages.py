@@ -7,7 +7,8 @@ once, in pipeline order, and reports: seconds and throughput per stage (decode f
 recovery person-frames/s, visibility frames/s, flow pairs/s, filtering and metrics points/s),
 end-to-end wall time, the process's peak resident memory after each stage (VmHWM), and the
 stage's cache bytes per frame. Then the scaling exponent of time and memory with length
-(log-log slope between the shortest and longest run). Medians over --repeats subprocess runs.
+(log-log slope between the shortest and longest run), and with people per frame (synthetic
+scenes of 1-4 people at the shortest length). Medians over --repeats subprocess runs.
 
     .venv/bin/python bench/stages.py [--lengths 100 300 1000] [--repeats 1] [--json out.json]
 """
@@ -32,7 +33,7 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
-def run_one(kind: str, length: int) -> dict:
+def run_one(kind: str, length: int, people: int = 3) -> dict:
     """All stages once in this process (called in a subprocess)."""
     from anthrotap.annotate import AnnotateConfig
     from anthrotap.body import load_body_model
@@ -65,12 +66,12 @@ def run_one(kind: str, length: int) -> dict:
 
     start = time.perf_counter()
     if kind == "synthetic":
-        scene = generate_scene(SceneConfig(n_people=3, n_frames=length, seed=31), body)
+        scene = generate_scene(SceneConfig(n_people=people, n_frames=length, seed=31), body)
         frames = stage("decode", lambda: render_scene(scene, body.rest_vertices), length, "frames_per_s",
                        lambda f: {"frames": f})
         fps = scene.config.fps
         meshes = stage("mesh_recovery", lambda: recover_meshes(frames, fps, cfg.mesh_recovery.model_copy(
-            update={"backend": "oracle"}), body=body, scene=scene), 3 * length, "person_frames_per_s",
+            update={"backend": "oracle"}), body=body, scene=scene), people * length, "person_frames_per_s",
             lambda m: mesh_arrays(m)[0])
     else:
         src, fps = read_frames(ROOT / "data" / "samples" / "sports2d_demo.mp4", DecodeConfig(max_side=640))
@@ -102,28 +103,34 @@ def run_one(kind: str, length: int) -> dict:
     return out
 
 
+def _child(kind: str, length: int, people: int) -> dict:
+    proc = subprocess.run([sys.executable, __file__, "--child", kind, str(length), str(people)], capture_output=True,
+                          text=True, cwd=ROOT)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if not line:
+        raise SystemExit(f"{kind} {length} {people}: child failed\n{proc.stderr[-3000:]}")
+    return json.loads(line[0][7:])
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--lengths", type=int, nargs="+", default=[100, 300])
     parser.add_argument("--kinds", nargs="+", default=["synthetic", "sports2d"])
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--people", type=int, nargs="+", default=[1, 2, 3, 4],
+                        help="synthetic scenes at the shortest length with these people counts (scaling with people)")
     parser.add_argument("--json", type=Path)
-    parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print("RESULT " + json.dumps(run_one(args.child[0], int(args.child[1]))))
+        print("RESULT " + json.dumps(run_one(args.child[0], int(args.child[1]), int(args.child[2]))))
         return
     results = []
     for kind in args.kinds:
         for length in args.lengths:
             runs = []
             for _ in range(args.repeats):
-                proc = subprocess.run([sys.executable, __file__, "--child", kind, str(length)], capture_output=True,
-                                      text=True, cwd=ROOT)
-                line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-                if not line:
-                    raise SystemExit(f"{kind} {length}: child failed\n{proc.stderr[-3000:]}")
-                runs.append(json.loads(line[0][7:]))
+                runs.append(_child(kind, length, 3))
             best = sorted(runs, key=lambda r: r["end_to_end_s"])[len(runs) // 2]  # the median run
             results.append(best)
             shares = {s: round(v["seconds"] / best["end_to_end_s"], 3) for s, v in best["stages"].items()}
@@ -142,8 +149,22 @@ def main():
             scaling[kind] = {"time_exponent": round(float(np.log(b["end_to_end_s"] / a["end_to_end_s"]) / lt), 3),
                              "memory_exponent": round(float(np.log(b["peak_rss_mb"] / a["peak_rss_mb"]) / lt), 3)}
     print("scaling with video length (log-log slope):", json.dumps(scaling))
+    by_people = []
+    if len(args.people) > 1:
+        length = min(args.lengths)
+        for n in sorted(args.people):
+            r = _child("synthetic", length, n)
+            by_people.append({"people": n, "end_to_end_s": r["end_to_end_s"], "peak_rss_mb": r["peak_rss_mb"],
+                              "visibility_s": r["stages"]["visibility"]["seconds"]})
+            print(f"synthetic T={length} people={n}: end-to-end {r['end_to_end_s']:6.1f} s  peak RSS "
+                  f"{r['peak_rss_mb']:6.0f} MB  visibility {r['stages']['visibility']['seconds']:.2f} s")
+        a, b = by_people[0], by_people[-1]
+        lp = np.log(b["people"] / a["people"])
+        scaling["people"] = {k.replace("_s", "").replace("_mb", "") + "_exponent": round(float(np.log(b[k] / a[k]) / lp), 3)
+                             for k in ("end_to_end_s", "peak_rss_mb", "visibility_s")}
+        print("scaling with people per frame (log-log slope):", json.dumps(scaling["people"]))
     if args.json:
-        args.json.write_text(json.dumps({"runs": results, "scaling": scaling}, indent=1))
+        args.json.write_text(json.dumps({"runs": results, "by_people": by_people, "scaling": scaling}, indent=1))
 
 
 if __name__ == "__main__":
