@@ -11,6 +11,7 @@ landmark model on given boxes (predicted from a person's track) at a larger scal
 """
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -18,6 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ._checks import as_frames
+from ._process import worker_threads
 from .pose_bundle import ensure_pose_bundle
 
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "keypoint_boxes"]
@@ -120,19 +122,27 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     frames = as_frames(frames)
     T, H, W, _ = frames.shape
     scale = min(1.0, config.max_side / max(H, W))
-    per_frame = []
     tiles = _tile_windows(H, W) if config.tile_every else []
-    with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker, \
-            _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
-        for t in range(T):
-            full = frames[t]
-            frame = full if scale == 1.0 else cv2.resize(
-                full, (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
-            result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
-            people = _people(result, np.array([W, H], np.float64), np.zeros(2))
-            if tiles and t % config.tile_every == 0:
-                people += _search_tiles(still, full, tiles, people, config)
-            per_frame.append(people)
+    tile_frames = list(range(0, T, config.tile_every)) if tiles else []
+    # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
+    # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
+    pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
+    try:
+        searched = pool.submit(_tile_candidates, frames, tile_frames, tiles, config) if pool else None
+        per_frame = []
+        with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker:
+            for t in range(T):
+                full = frames[t]
+                frame = full if scale == 1.0 else cv2.resize(
+                    full, (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
+                result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
+                per_frame.append(_people(result, np.array([W, H], np.float64), np.zeros(2)))
+        candidates = searched.result() if searched else _tile_candidates(frames, tile_frames, tiles, config)
+    finally:
+        if pool:
+            pool.shutdown()
+    for t, found in candidates.items():
+        per_frame[t] += _new_people(per_frame[t], found)
     return Detections.from_lists(per_frame)
 
 
@@ -144,22 +154,33 @@ def _tile_windows(H: int, W: int) -> list[tuple[int, int, int]]:
     return [(int(s), 0, side) if W >= H else (0, int(s), side) for s in starts]
 
 
-def _search_tiles(still, frame, tiles, found, config: DetectionConfig) -> list:
-    """People found in tiles of one frame that overlap none already found (IoU < 0.4)."""
+def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig) -> dict[int, list]:
+    """Frame index -> people found in its tiles (tile order), in pixels of the frame."""
+    out = {}
+    with _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
+        for t in tile_frames:
+            frame, found = frames[t], []
+            for left, top, side in tiles:
+                tile = frame[top:top + side, left:left + side]
+                if side > config.max_side:
+                    tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
+                found += _people(still.detect(_mp_image(tile)), np.array([side, side], np.float64),
+                                 np.array([left, top], np.float64))
+            out[t] = found
+    return out
+
+
+def _new_people(found, candidates) -> list:
+    """Tile candidates overlapping no person found so far (IoU < 0.4), taken in order."""
     from .tracking import box_iou  # tracking imports this module
 
     boxes = [keypoint_boxes(xy, c) for xy, c, _ in found]
     extra = []
-    for left, top, side in tiles:
-        tile = frame[top:top + side, left:left + side]
-        if side > config.max_side:
-            tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
-        for xy, c, w in _people(still.detect(_mp_image(tile)), np.array([side, side], np.float64),
-                                np.array([left, top], np.float64)):
-            box = keypoint_boxes(xy, c)
-            if np.isfinite(box).all() and all(box_iou(box, b) < 0.4 for b in boxes):
-                boxes.append(box)
-                extra.append((xy, c, w))
+    for xy, c, w in candidates:
+        box = keypoint_boxes(xy, c)
+        if np.isfinite(box).all() and all(box_iou(box, b) < 0.4 for b in boxes):
+            boxes.append(box)
+            extra.append((xy, c, w))
     return extra
 
 

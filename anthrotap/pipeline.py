@@ -13,6 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ._checks import as_array, as_array_like
+from ._process import worker_threads
 from .body import farthest_point_sampling
 from .camera import Intrinsics, in_image, project
 from .filtering import FilterParams, FilterResult, filter_tracks, training_visibility
@@ -51,7 +52,6 @@ class VisibilityConfig(BaseModel):
     backend: Literal["embree", "torch"] = Field("embree", description="embree: BVH refitted frame to frame "
                                                 "(anthrotap.embree_occlusion); torch: exact tiled Moller-Trumbore")
     device: str = Field("cpu", description="torch backend device")
-    threads: int = Field(0, ge=0, description="embree query threads (0: every core)")
 
 
 class ProjectedTracks(NamedTuple):
@@ -131,7 +131,7 @@ def visibility_sequence(people_vertices, tracked, faces, vertex_ids, config: Vis
     P, T, Q = dims["P"], dims["T"], dims["Q"]
     out = np.zeros((P, Q, T), bool)
     if config.backend == "embree":  # one scene for the whole video: vertices move, the BVH is refitted
-        with OcclusionScene(faces, P, dims["V"], threads=config.threads or None) as scene:
+        with OcclusionScene(faces, P, dims["V"], threads=worker_threads()) as scene:
             for t in range(T):
                 present = np.flatnonzero(tracked[:, t])
                 if present.size:

@@ -8,9 +8,12 @@ when its box overlaps the expected one (IoU >= ``min_iou``). Track ends are exte
 frame until a crop finds nobody or ``max_extend`` frames are added.
 """
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ._process import worker_threads
 from .detection import CropDetector, DetectionConfig, keypoint_boxes
 from .tracking import PersonTracks, box_iou, bridged_frames, predicted_boxes
 
@@ -49,6 +52,27 @@ def _taken(tracks: PersonTracks, p: int, t: int, box, min_iou: float) -> bool:
     return bool((box_iou(boxes, box[None]) >= min_iou).any())
 
 
+def _detect_crops(frames, detection: DetectionConfig, requests: list) -> tuple[list, int]:
+    """Run :meth:`CropDetector.detect` for each (t, box), spread over threads (one model each;
+    mediapipe releases the GIL). Returns the results in request order and the crops run."""
+    n = min(worker_threads(), max(1, len(requests) // 8))
+    parts = [requests[i::n] for i in range(n)]
+
+    def run(part):
+        with CropDetector(frames, detection) as crops:
+            return [crops.detect(t, box) for t, box in part], crops.crops_run
+
+    if n == 1:
+        results = [run(parts[0])]
+    else:
+        with ThreadPoolExecutor(n) as pool:
+            results = list(pool.map(run, parts))
+    found = [None] * len(requests)
+    for i, (part_found, _) in enumerate(results):
+        found[i::n] = part_found
+    return found, sum(count for _, count in results)
+
+
 def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | None = None,
                    config: RecallConfig | None = None) -> tuple[PersonTracks, dict]:
     """Fill bridged gaps and extend track ends from crops.
@@ -72,9 +96,11 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
         return tracks, stats
     T = tracks.observed.shape[1]
     boxes = predicted_boxes(tracks)
-    with CropDetector(frames, detection) as crops:
-        for p, t in zip(*np.nonzero(tracks.bridged & np.isfinite(boxes).all(-1))):
-            stats["recovered_gaps"] += _accept(tracks, p, t, crops.detect(t, boxes[p, t]), boxes[p, t], config.min_iou)
+    gaps = list(zip(*np.nonzero(tracks.bridged & np.isfinite(boxes).all(-1))))
+    found, stats["crops"] = _detect_crops(frames, detection, [(t, boxes[p, t]) for p, t in gaps])
+    for (p, t), person in zip(gaps, found):  # each gap frame is its own (p, t): order-free
+        stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
+    with CropDetector(frames, detection) as crops:  # extending a track end goes frame by frame
         for p in range(tracks.n_people):
             for step in (1, -1):
                 for _ in range(config.max_extend):
@@ -87,6 +113,6 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                     if not _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
                         break
                     stats["extended"] += 1
-        stats["crops"] = crops.crops_run
+        stats["crops"] += crops.crops_run
     tracks.bridged = bridged_frames(tracks.observed, config.max_gap)
     return tracks, stats

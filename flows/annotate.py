@@ -66,9 +66,12 @@ def annotate_video_task(source: VideoSource, params: AnnotateParameters) -> dict
     import cv2
     import torch
 
+    from anthrotap._process import THREADS_ENV
+
     threads = max(1, (os.cpu_count() or 1) // max(params.workers, 1))
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
+    os.environ[THREADS_ENV] = str(threads)  # detection, crop re-runs and ray casting
     return _pipeline(source, params, inline=True)
 
 

@@ -144,7 +144,8 @@ def _chunks(shape: tuple, dtype: np.dtype, target_bytes: int = 4 << 20) -> tuple
 
 class ChunkReader:
     """Read-only view of a stored array that reads whole chunks along axis 0 and keeps the last
-    one: sequential ``reader[t]`` decompresses each chunk once; memory is one chunk.
+    two: sequential ``reader[t]`` decompresses each chunk once (also with two threads reading at
+    different places); memory is two chunks. Safe to share between threads.
 
     Supports ``shape``, ``dtype``, ``ndim``, ``len``, ``reader[t]`` (int), ``reader[t0:t1]``
     and, for anything else (or ``np.asarray``), the whole array.
@@ -156,16 +157,20 @@ class ChunkReader:
         self.dtype = np.dtype(array.dtype)
         self.ndim = len(self.shape)
         self._rows = int(array.chunks[0]) if self.ndim else 1
-        self._start, self._block = -1, None
+        self._recent: tuple = ()  # ((start, block), ...) newest first, replaced whole (thread-safe)
 
     def __len__(self) -> int:
         return self.shape[0]
 
     def _chunk(self, t: int) -> np.ndarray:
         start = (t // self._rows) * self._rows
-        if start != self._start:
-            self._block, self._start = self._array[start:start + self._rows], start
-        return self._block[t - start]
+        recent = self._recent
+        for s, block in recent:
+            if s == start:
+                return block[t - start]
+        block = self._array[start:start + self._rows]
+        self._recent = ((start, block),) + recent[:1]
+        return block[t - start]
 
     def __getitem__(self, key):
         if isinstance(key, (int, np.integer)):

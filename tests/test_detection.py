@@ -64,3 +64,26 @@ def test_crop_rerun_finds_the_person_again(clip, detections):
         assert crops.detect(t, [-500, -500, -400, -400]) is None  # a box outside the frame
     assert found is not None
     assert box_iou(keypoint_boxes(found[0], found[1]), box) > 0.5
+
+
+def test_threads_do_not_change_detections_or_crop_reruns(clip, monkeypatch):
+    """The tile search beside the VIDEO pass and the parallel gap crops give the same results as
+    one thread."""
+    from anthrotap._process import THREADS_ENV
+    from anthrotap.recall import recover_missed
+    from anthrotap.tracking import track_people
+
+    frames, fps = clip
+    frames = frames[:40]
+    runs = []
+    for threads in ("1", "2"):
+        monkeypatch.setenv(THREADS_ENV, threads)
+        det = detect_people(frames, fps)
+        tracks, stats = recover_missed(frames, track_people(det))
+        runs.append((det, tracks, stats))
+    (d1, t1, s1), (d2, t2, s2) = runs
+    np.testing.assert_array_equal(d1.count, d2.count)
+    np.testing.assert_array_equal(d1.keypoints, d2.keypoints)
+    np.testing.assert_array_equal(t1.observed, t2.observed)
+    np.testing.assert_array_equal(t1.keypoints, t2.keypoints)
+    assert s1 == s2 and s1["crops"] > 0

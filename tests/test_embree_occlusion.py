@@ -36,7 +36,7 @@ def test_video_visibility_agrees_with_exact_ray_casting(body):
     tracked[1, 3:6] = False  # a person leaves and returns
     tracked[:, 8] = False  # nobody
     ids = np.arange(0, scene.vertices.shape[2], 7)
-    refit = visibility_sequence(scene.vertices, tracked, scene.faces, ids, VisibilityConfig(threads=2))
+    refit = visibility_sequence(scene.vertices, tracked, scene.faces, ids, VisibilityConfig())
     P, Q = len(tracked), len(ids)
     refit = refit.reshape(P, Q, -1)
     for t in range(tracked.shape[1]):
