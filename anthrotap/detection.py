@@ -157,6 +157,8 @@ def _tile_windows(H: int, W: int) -> list[tuple[int, int, int]]:
 def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig) -> dict[int, list]:
     """Frame index -> people found in its tiles (tile order), in pixels of the frame."""
     out = {}
+    if not tile_frames:  # no model to load
+        return out
     with _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
         for t in tile_frames:
             frame, found = frames[t], []

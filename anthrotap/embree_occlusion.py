@@ -149,8 +149,6 @@ class OcclusionScene:
         dist = np.linalg.norm(points, axis=1)
         n_packets = -(-M // _PACKET)
         rays = _aligned((n_packets, _RAY_FIELDS, _PACKET), np.float32)
-        lanes = np.zeros((n_packets * _PACKET,), bool)
-        lanes[:M] = True
         d = np.zeros((n_packets * _PACKET, 3), np.float64)
         d[:M] = points / dist[:, None]
         far = np.zeros(n_packets * _PACKET)
@@ -160,8 +158,8 @@ class OcclusionScene:
         rays[:, 6] = d[:, 2].reshape(n_packets, _PACKET)
         rays[:, 8] = far.reshape(n_packets, _PACKET)
         rays.view(np.uint32)[:, 9] = 0xFFFFFFFF  # ray mask: every geometry
-        valid = _aligned((n_packets, _PACKET), np.int32)
-        valid[...] = np.where(lanes.reshape(n_packets, _PACKET), -1, 0)
+        valid = _aligned((n_packets, _PACKET), np.int32)  # -1: lane holds a ray, 0: padding
+        valid.reshape(-1)[:M] = -1
         scene, fn = self._scene, self._lib.rtcOccluded16
         stride_r, stride_v = rays.strides[0], valid.strides[0]
         base_r, base_v = rays.ctypes.data, valid.ctypes.data

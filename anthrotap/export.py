@@ -282,7 +282,7 @@ def safe_name(name: str) -> str:
 def write_video(path, frames, fps: float) -> Path:
     """Write (T, H, W, 3) uint8 RGB frames as an mp4 (``mp4v``), atomically."""
     frames = as_frames(frames)
-    return _write_frames(path, (frames[t] for t in range(len(frames))), (frames.shape[2], frames.shape[1]), fps)
+    return _write_frames(path, iter(frames), (frames.shape[2], frames.shape[1]), fps)
 
 
 def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:

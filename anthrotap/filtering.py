@@ -104,8 +104,9 @@ def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterPa
         erroneous[rows, t] = np.linalg.norm((d_hmr - xi) / length[:, None], axis=1) > params.tau_dist
 
     counted = exists & visible[:, :-1] & reliable
-    ratio = (erroneous & counted).sum(axis=1) / (counted.sum(axis=1) + params.eps_ratio)
-    keep = (ratio <= params.tau_ratio) & (counted.sum(axis=1) >= params.min_checked)
+    checked = counted.sum(axis=1)
+    ratio = (erroneous & counted).sum(axis=1) / (checked + params.eps_ratio)
+    keep = (ratio <= params.tau_ratio) & (checked >= params.min_checked)
     valid = exists & keep[:, None] & ~erroneous
     return FilterResult(reliable, erroneous, ratio, keep, valid, exists)
 

@@ -133,10 +133,9 @@ def visibility_sequence(people_vertices, tracked, faces, vertex_ids, config: Vis
     if config.backend == "embree":  # one scene for the whole video: vertices move, the BVH is refitted
         with OcclusionScene(faces, P, dims["V"], threads=worker_threads()) as scene:
             for t in range(T):
-                present = np.flatnonzero(tracked[:, t])
-                if present.size:
-                    out[present, :, t] = _visible_in_scene(scene, verts[:, t], tracked[:, t], present, ids,
-                                                           config.eps_hit, t)
+                if tracked[:, t].any():
+                    out[tracked[:, t], :, t] = _visible_in_scene(scene, verts[:, t], tracked[:, t], ids,
+                                                                 config.eps_hit, t)
         return out.reshape(P * Q, T)
     for t in range(T):  # one frame's scene at a time
         present = np.flatnonzero(tracked[:, t])
@@ -147,18 +146,18 @@ def visibility_sequence(people_vertices, tracked, faces, vertex_ids, config: Vis
     return out.reshape(P * Q, T)
 
 
-def _visible_in_scene(scene: OcclusionScene, frame_vertices, present_mask, present, ids, eps_hit: float,
-                      t: int) -> np.ndarray:
-    """(len(present), Q) visibility of the query vertices of the present people in one frame."""
+def _visible_in_scene(scene: OcclusionScene, frame_vertices, present, ids, eps_hit: float, t: int) -> np.ndarray:
+    """(present people, Q) visibility of their query vertices in one frame; present: (P,) bool."""
     frame = np.asarray(frame_vertices)
-    if not np.isfinite(frame[present]).all():
+    people = frame[present]
+    if not np.isfinite(people).all():
         raise ValueError(f"people_vertices: frame {t} has NaN or infinite vertices of a tracked person")
-    scene.update(frame, present_mask)
-    points = frame[present][:, ids].reshape(-1, 3).astype(np.float64)
+    scene.update(frame, present)
+    points = people[:, ids].reshape(-1, 3).astype(np.float64)
     front = points[:, 2] > NEAR_Z
     vis = np.zeros(len(points), bool)
     vis[front] = ~scene.occluded(points[front], eps_hit)
-    return vis.reshape(len(present), len(ids))
+    return vis.reshape(len(people), len(ids))
 
 
 def annotate_meshes(people_vertices, tracked, faces, intrinsics: Intrinsics, vertex_ids, frames=None, flows=None,

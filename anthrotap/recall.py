@@ -55,6 +55,8 @@ def _taken(tracks: PersonTracks, p: int, t: int, box, min_iou: float) -> bool:
 def _detect_crops(frames, detection: DetectionConfig, requests: list) -> tuple[list, int]:
     """Run :meth:`CropDetector.detect` for each (t, box), spread over threads (one model each;
     mediapipe releases the GIL). Returns the results in request order and the crops run."""
+    if not requests:  # no model to load
+        return [], 0
     n = min(worker_threads(), max(1, len(requests) // 8))
     parts = [requests[i::n] for i in range(n)]
 

@@ -28,12 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-
-def peak_rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+from stages import peak_rss_mb  # noqa: E402  (bench/stages.py, next to this script)
 
 
 def make_input(length: int, width: int, height: int) -> tuple[Path, Path]:
