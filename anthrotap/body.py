@@ -25,6 +25,7 @@ from .errors import BodyModelError
 
 __all__ = [
     "ANNY_TO_CAMERA",
+    "model_files",
     "PHENOTYPE_LABELS",
     "BodyModel",
     "load_body_model",
@@ -160,6 +161,12 @@ def load_body_model(device: str = "cpu") -> BodyModel:
         return BodyModel(anny.Anny(), device=device)
     except Exception as exc:  # anny raises many kinds; wrap them with the cache location
         raise BodyModelError(f"could not build the Anny body model (cache {cache}): {exc}") from exc
+
+
+def model_files() -> list[Path]:
+    """The body model's data files built at set-up (the compact Anny model data under the cache
+    directory), sorted: what a pipeline stage that poses meshes reads besides the anny package."""
+    return sorted(_cache_dir().rglob("build_compact_model_data_*.safetensors"))
 
 
 def _cache_dir() -> Path:

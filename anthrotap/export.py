@@ -29,16 +29,19 @@ __all__ = [
     "load_training_npy",
     "tapvid_entry",
     "save_tapvid_pickle",
+    "merge_tapvid_pickles",
     "write_overlay_video",
     "draw_mesh_points",
     "write_mesh_overlay_video",
     "draw_overlay",
     "safe_name",
+    "output_stem",
     "write_video",
     "export_video_labels",
 ]
 
-#: Fewest frames a video needs for the reference loader (48-frame windows at dilation 2).
+#: Fewest frames a video needs for the AnthroTAP training loader: it samples 48-frame windows at
+#: dilation 2, i.e. (48 - 1) * 2 + 1 = 95 frames, and skips (then fails on) shorter label files.
 MIN_TRAINING_FRAMES = 95
 
 
@@ -48,7 +51,10 @@ class ExportConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     min_visible_frames: int = Field(4, ge=1, description="drop tracks with fewer labelled-visible frames")
-    tapvid_pickle: bool = Field(False, description="also write a TAP-Vid style pickle")
+    min_training_frames: int = Field(MIN_TRAINING_FRAMES, ge=0, description=(
+        "videos with fewer frames are reported as not trainable and get no labels/<name>.npy (the AnthroTAP "
+        "loader's 48-frame windows at dilation 2 need 95); 0 keeps every video"))
+    tapvid_pickle: bool = Field(False, description="also write a TAP-Vid pickle per clip (and one for the dataset)")
     overlay: bool = Field(True, description="write an overlay video of the kept tracks")
     overlay_tracks: int = Field(300, ge=1, description="tracks drawn in the overlay")
     overlay_trail: int = Field(8, ge=0, description="trail length in frames")
@@ -83,7 +89,8 @@ def select_trainable_tracks(label_visible, min_visible_frames: int = 4) -> np.nd
     return np.asarray(label_visible, bool).sum(axis=1) >= min_visible_frames
 
 
-def training_record(tracks, label_visible, size_hw, video_path: str) -> dict:
+def training_record(tracks, label_visible, size_hw, video_path: str, person=None, vertex=None,
+                    body_model: str | None = None) -> dict:
     """The dict stored in an AnthroTAP training ``.npy``.
 
     Parameters
@@ -92,10 +99,15 @@ def training_record(tracks, label_visible, size_hw, video_path: str) -> dict:
     label_visible : (N, T) bool, True where the label may be trained on as visible
     size_hw : (int, int)
     video_path : str, relative to the data root
+    person : (N,) int, optional: the person track each point lies on
+    vertex : (N,) int, optional: the body-model vertex id of each point
+    body_model : str, optional: the body model the vertex ids index ("anny", "smpl")
 
     Returns
     -------
-    dict: tracks (T, N, 2) float32 finite, occlusion (T, N) bool, video_size (h, w), video_path
+    dict: tracks (T, N, 2) float32 finite, occlusion (T, N) bool, video_size (h, w), video_path;
+    and, where given, person (N,) int32, vertex (N,) int32, body_model str. The AnthroTAP loader
+    reads tracks, occlusion, video_size and video_path by name and ignores the other keys.
     """
     dims: dict = {}
     X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float32).copy()
@@ -103,12 +115,18 @@ def training_record(tracks, label_visible, size_hw, video_path: str) -> dict:
     finite = np.isfinite(X).all(axis=-1)
     vis = vis & finite
     X = _fill_gaps(X, finite)
-    return {
+    record = {
         "tracks": np.ascontiguousarray(X.transpose(1, 0, 2)),
         "occlusion": np.ascontiguousarray(~vis.T),
         "video_size": (int(size_hw[0]), int(size_hw[1])),
         "video_path": str(video_path),
     }
+    for name, ids in (("person", person), ("vertex", vertex)):
+        if ids is not None:
+            record[name] = as_array(ids, name, "N", dims).astype(np.int32)
+    if body_model is not None:
+        record["body_model"] = str(body_model)
+    return record
 
 
 def _fill_gaps(X: np.ndarray, finite: np.ndarray) -> np.ndarray:
@@ -168,6 +186,25 @@ def save_tapvid_pickle(path, entries: dict) -> Path:
     with _staged(path) as tmp, open(tmp, "wb") as fh:
         pickle.dump(entries, fh, protocol=pickle.HIGHEST_PROTOCOL)
     return Path(path)
+
+
+def merge_tapvid_pickles(path, files, trust: bool = True) -> Path:
+    """One TAP-Vid pickle {clip: entry} from per-clip pickles written by :func:`save_tapvid_pickle`
+    in this run, in the layout tapnet's DAVIS reader loads as one file. The reader holds the whole
+    dataset in memory, and so does this (one copy of every clip's frames).
+
+    ``trust``: the files are this run's own outputs (pickles run code: pass False for others)."""
+    if not trust:
+        raise InputError("merge_tapvid_pickles: unpickling runs code; only this run's own files (trust=True)")
+    merged: dict = {}
+    for file in files:
+        with open(file, "rb") as fh:
+            part = pickle.load(fh)
+        clash = set(part) & set(merged)
+        if clash:
+            raise InputError(f"{file}: clip names {sorted(clash)[:3]} already in the dataset pickle")
+        merged.update(part)
+    return save_tapvid_pickle(path, merged)
 
 
 #: Track overlays cycle through this many colours (tracks of one colour are drawn in one call).
@@ -279,6 +316,11 @@ def safe_name(name: str) -> str:
     return stem[:200]
 
 
+def output_stem(source_name: str) -> str:
+    """The file stem of a video's outputs: ``ballet/abc`` -> ``ballet__abc`` (never escapes)."""
+    return safe_name(str(source_name).replace("/", "__"))
+
+
 def write_video(path, frames, fps: float) -> Path:
     """Write (T, H, W, 3) uint8 RGB frames as an mp4 (``mp4v``), atomically."""
     frames = as_frames(frames)
@@ -300,17 +342,21 @@ def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
 
 
 def export_video_labels(out_root, name: str, frames, fps: float, tracks, label_visible,
-                        config: ExportConfig | None = None, video_relpath: str | None = None) -> dict:
+                        config: ExportConfig | None = None, video_relpath: str | None = None, person=None,
+                        vertex=None, body_model: str | None = None, labels: bool | None = None) -> dict:
     """Write every output of one video under ``out_root``.
 
     Layout: ``videos/<name>.mp4`` (the frames, unless ``video_relpath`` names an existing video
-    under ``out_root`` with exactly these frames), ``labels/<name>.npy`` (training format),
-    ``overlays/<name>.mp4`` and, if asked, ``tapvid/<name>.pkl``.
+    under ``out_root`` with exactly these frames), ``labels/<name>.npy`` (training format; only
+    for a trainable video), ``overlays/<name>.mp4`` and, if asked, ``tapvid/<name>.pkl``.
 
     Parameters
     ----------
     frames : (T, H, W, 3) uint8 RGB
     tracks : (N, T, 2) float; label_visible : (N, T) bool
+    person, vertex : (N,) int, optional, stored per track in the label record
+    labels : write ``labels/<name>.npy``; default: when T >= ``config.min_training_frames``
+        (a stale label file of this name is removed otherwise, so the loader never reads it)
 
     Returns
     -------
@@ -323,17 +369,29 @@ def export_video_labels(out_root, name: str, frames, fps: float, tracks, label_v
     keep = select_trainable_tracks(label_visible, config.min_visible_frames)
     tracks = np.asarray(tracks)[keep]
     label_visible = np.asarray(label_visible, bool)[keep]
+    person = None if person is None else np.asarray(person)[keep]
+    vertex = None if vertex is None else np.asarray(vertex)[keep]
     outputs: dict = {"tracks_exported": int(keep.sum())}
     if video_relpath is None:
         video_relpath = f"videos/{stem}.mp4"
         write_video(out_root / video_relpath, frames, fps)
     outputs["video"] = str(out_root / video_relpath)
-    record = training_record(tracks, label_visible, frames.shape[1:3], video_relpath)
-    outputs["labels"] = str(save_training_npy(out_root / "labels" / f"{stem}.npy", record))
+    labels_path = out_root / "labels" / f"{stem}.npy"
+    if labels is None:
+        labels = frames.shape[0] >= config.min_training_frames
+    if labels:
+        record = training_record(tracks, label_visible, frames.shape[1:3], video_relpath, person, vertex, body_model)
+        outputs["labels"] = str(save_training_npy(labels_path, record))
+    else:
+        labels_path.unlink(missing_ok=True)
     if config.overlay:
         outputs["overlay"] = str(write_overlay_video(out_root / "overlays" / f"{stem}.mp4", frames, tracks,
                                                      label_visible, fps, config.overlay_tracks, config.overlay_trail))
+    else:
+        (out_root / "overlays" / f"{stem}.mp4").unlink(missing_ok=True)
     if config.tapvid_pickle:  # the TAP-Vid format holds the video itself: loaded whole here
         entry = tapvid_entry(np.asarray(frames), tracks, label_visible)
         outputs["tapvid"] = str(save_tapvid_pickle(out_root / "tapvid" / f"{stem}.pkl", {stem: entry}))
+    else:
+        (out_root / "tapvid" / f"{stem}.pkl").unlink(missing_ok=True)
     return outputs

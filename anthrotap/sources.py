@@ -13,7 +13,7 @@ from pathlib import Path
 from .errors import InputError
 from .video import FRAME_SUFFIXES, VIDEO_SUFFIXES, natural_key
 
-__all__ = ["VideoSource", "discover_letsdance", "discover_inputs"]
+__all__ = ["VideoSource", "discover_letsdance", "discover_inputs", "LETSDANCE_FPS"]
 
 _LETSDANCE_FRAME = re.compile(r"^(?P<clip>.+)_(?P<index>\d{4})$")
 
@@ -32,8 +32,13 @@ class VideoSource:
         return self.frames if self.frames else self.path
 
 
-def discover_letsdance(root) -> tuple[list[VideoSource], list[str]]:
-    """Group a Let's Dance root into videos.
+#: Frame rate of Let's Dance frame folders as AnthroTAP's training code reads them (its videos are
+#: ``mp4_10fps``): frame folders carry no rate of their own.
+LETSDANCE_FPS = 10.0
+
+
+def discover_letsdance(root, fps: float = LETSDANCE_FPS) -> tuple[list[VideoSource], list[str]]:
+    """Group a Let's Dance root into videos of frame rate ``fps`` (the rate the exported mp4s get).
 
     Returns
     -------
@@ -55,7 +60,10 @@ def discover_letsdance(root) -> tuple[list[VideoSource], list[str]]:
                 skipped.append(str(file))
                 continue
             groups.setdefault((category.name, m["clip"]), []).append(file)
-    sources = [VideoSource(name=f"{cat}/{clip}", frames=[str(f) for f in sorted(files, key=lambda f: natural_key(f.name))])
+    if not fps > 0:
+        raise InputError(f"{root}: frame rate must be positive, got {fps}")
+    sources = [VideoSource(name=f"{cat}/{clip}", frames=[str(f) for f in sorted(files, key=lambda f: natural_key(f.name))],
+                           fps=float(fps))
                for (cat, clip), files in sorted(groups.items())]
     return sources, sorted(skipped)
 

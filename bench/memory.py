@@ -95,13 +95,13 @@ def run_stages(video: Path, meshes: Path) -> dict:
         refs[name] = ref
         return ref
 
-    d = stage("decode", decode, source, cfg.decode)
+    d = stage("decode", decode, source, cfg)
     m = stage("mesh_recovery", mesh_recovery, d, cfg)
     p = stage("projection", projection, m, cfg)
     v = stage("visibility", visibility, m, p, cfg)
     fl = stage("flow", optical_flow, d, cfg)
     f = stage("filtering", filtering, p, v, fl, cfg)
-    mt = stage("metrics", metrics, d, m, p, f)
+    mt = stage("metrics", metrics, d, m, p, f, cfg)
     stage("export", export, source, out_root, d, m, p, f, mt, cfg)
     cache = StageCache(root)
     T = int(cache.open("decode", d.key).group["frames"].shape[0])

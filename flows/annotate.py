@@ -15,7 +15,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from pydantic import BaseModel, ConfigDict, Field
 
 from anthrotap.annotate import AnnotateConfig
-from anthrotap.sources import VideoSource, discover_inputs, discover_letsdance
+from anthrotap.sources import LETSDANCE_FPS, VideoSource, discover_inputs, discover_letsdance
 from storage import StageCache
 from tasks.stages import decode, export, filtering, mesh_recovery, metrics, optical_flow, projection, visibility
 
@@ -33,6 +33,9 @@ class AnnotateParameters(BaseModel):
 
     inputs: list[str] = Field(default_factory=list, description="video files or frame folders")
     letsdance_root: str | None = Field(None, description="a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)")
+    letsdance_fps: float = Field(LETSDANCE_FPS, gt=0, description="frame rate of the Let's Dance root's frames (and of "
+                                 "the mp4s written for them); AnthroTAP's training code reads Let's Dance at 10 fps")
+    tapvid: bool = Field(False, description="also write TAP-Vid pickles: one per clip and tapvid_dataset.pkl for the run")
     output_root: str = "outputs/letsdance"
     cache_root: str = ".cache/stages"
     config: AnnotateConfig = AnnotateConfig()
@@ -47,7 +50,7 @@ class AnnotateParameters(BaseModel):
 def _sources(params: AnnotateParameters) -> tuple[list[VideoSource], list[str]]:
     sources, skipped = discover_inputs(params.inputs), []
     if params.letsdance_root:
-        found, skipped = discover_letsdance(params.letsdance_root)
+        found, skipped = discover_letsdance(params.letsdance_root, params.letsdance_fps)
         sources += found
     return (sources[: params.max_videos] if params.max_videos else sources), skipped
 
@@ -79,7 +82,7 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     """The stage graph of one video: as Prefect tasks (subflow) or their plain functions (inline)."""
     root, cfg, force = params.cache_root, params.config, set(params.force)
     call = (lambda t: t.fn) if inline else (lambda t: t)
-    d = call(decode)(root, source, cfg.decode, "decode" in force)
+    d = call(decode)(root, source, cfg, "decode" in force)
     beside = not inline and params.concurrency > 1
     if beside:
         flows = optical_flow.submit(root, d, cfg, "flow" in force)  # runs beside mesh recovery
@@ -91,7 +94,7 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     if beside:
         fl = flows.result()
     f = call(filtering)(root, p, v, fl, cfg, "filtering" in force)
-    mt = call(metrics)(root, d, m, p, f, "metrics" in force)
+    mt = call(metrics)(root, d, m, p, f, cfg, "metrics" in force)
     e = call(export)(root, source, params.output_root, d, m, p, f, mt, cfg, "export" in force)
     refs = {r.stage: r for r in (d, m, p, v, fl, f, mt, e)}
     cache = StageCache(root)
@@ -116,8 +119,17 @@ def annotate_sources(sources: list[VideoSource], params: AnnotateParameters) -> 
     return _run(sources, [], params)
 
 
+def effective(params: AnnotateParameters) -> AnnotateParameters:
+    """The parameters with their shortcuts applied to the stage settings (``tapvid``)."""
+    if params.tapvid and not params.config.export.tapvid_pickle:
+        export = params.config.export.model_copy(update={"tapvid_pickle": True})
+        params = params.model_copy(update={"config": params.config.model_copy(update={"export": export})})
+    return params
+
+
 def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParameters) -> dict:
     log = get_run_logger()
+    params = effective(params)
     StageCache(params.cache_root).clean_staging(older_than_s=6 * 3600)  # writers of a crashed run
     if skipped:
         log.warning("skipped %d files that are not Let's Dance frames, e.g. %s", len(skipped), skipped[:3])
@@ -142,7 +154,15 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
             per_video = annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=params.concurrency))
             collect(source, _outcome(per_video(source, params, return_state=True)))
             update_progress_artifact(progress, progress=100.0 * (i + 1) / max(len(sources), 1))
+    for row in rows:
+        if not row["trainable"]:
+            log.warning("video %s is not trainable: %s", row["name"], row["not_trainable_reason"])
     summary = dataset_summary(rows, failures, skipped, time.perf_counter() - start)
+    if params.config.export.tapvid_pickle and rows:
+        from anthrotap.export import merge_tapvid_pickles
+
+        summary["tapvid_dataset"] = str(merge_tapvid_pickles(
+            Path(params.output_root) / "tapvid_dataset.pkl", [r["outputs"]["tapvid"] for r in rows]))
     summary["summary_file"] = str(write_dataset_summary(Path(params.output_root), summary))
     if rows:
         create_table_artifact(key="annotate-videos", table=[video_row(r) for r in rows],
@@ -183,13 +203,23 @@ def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id:
 
 
 def summary_markdown(summary: dict, params: AnnotateParameters) -> str:
+    import base64
+
+    from .report import summary_figure_png
+
     lines = [f"# AnthroTAP run: {summary['videos_done']} videos done, {len(summary['failed'])} failed",
              f"- complexity {summary['complexity']:.4f}, diversity {summary['diversity']:.4f}",
-             f"- tracks kept {summary['tracks_kept']} of {summary['tracks']}",
+             f"- tracks kept {summary['tracks_kept']} of {summary['tracks']}; exported {summary['tracks_exported']} "
+             f"with {summary['labelled_points']} labelled points",
              f"- outputs: `{Path(params.output_root).resolve()}` (summary `{summary.get('summary_file', '')}`)",
              f"- cache: `{Path(params.cache_root).resolve()}`, stage hits {summary['cache_hits']} of {summary['stage_runs']}"]
     for f in summary["failed"]:
         lines.append(f"- **failed** `{f['name']}`: {f['error']}")
+    for v in summary["not_trainable"]:
+        lines.append(f"- **not trainable** `{v['name']}`: {v['reason']}")
+    if summary["videos"]:
+        png = base64.b64encode(summary_figure_png(summary)).decode()
+        lines += ["", f"![dataset summary](data:image/png;base64,{png})"]
     return "\n".join(lines)
 
 

@@ -7,14 +7,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["video_row", "video_report", "dataset_summary", "write_dataset_summary", "overlay_still_png"]
+__all__ = ["video_row", "video_report", "dataset_summary", "write_dataset_summary", "overlay_still_png",
+           "summary_figure_png", "PAPER_DATASETS"]
+
+#: Trajectory complexity / diversity of datasets in the paper (Table 1), for the summary plot.
+PAPER_DATASETS = {"Anthro-LD": (1.2492, 0.1008), "Kubric": (0.1772, 0.1165), "PointOdyssey": (0.5222, 0.1597),
+                  "DriveTrack": (0.4396, 0.0073)}
 
 
 def video_row(s: dict) -> dict:
     """One table row of the UI's per-video table."""
     kept = s["tracks_kept"] / s["tracks"] if s["tracks"] else 0.0
     row = {"video": s["name"], "frames": s["frames"], "people": s["people"], "tracks": s["tracks"],
-           "kept share": round(kept, 3), "complexity": round(s["complexity"], 4), "diversity": round(s["diversity"], 4)}
+           "kept share": round(kept, 3), "exported": s["tracks_exported"], "labelled points": s["labelled_points"],
+           "trainable": "yes" if s["trainable"] else f"no: {s['not_trainable_reason']}",
+           "complexity": round(s["complexity"], 4), "diversity": round(s["diversity"], 4)}
     for stage, sec in s["seconds"].items():
         row[f"{stage} s"] = sec
     row["cache"] = ", ".join(f"{k}:{'hit' if v else 'miss'}" for k, v in s["cache_hit"].items())
@@ -45,7 +52,10 @@ def video_report(s: dict) -> None:
     outputs = s["outputs"]
     lines = [f"## {s['name']}", "",
              f"{s['frames']} frames, {s['people']} people, {s['tracks_kept']}/{s['tracks']} tracks kept, "
+             f"{s['tracks_exported']} exported with {s['labelled_points']} labelled points, "
              f"complexity {s['complexity']:.4f}, diversity {s['diversity']:.4f}", ""]
+    if not s["trainable"]:
+        lines += [f"**Not trainable**: {s['not_trainable_reason']} (no `labels/` file written)", ""]
     still = outputs.get("mesh_overlay") or outputs.get("overlay")
     png = overlay_still_png(still) if still else None
     if png:
@@ -60,9 +70,12 @@ def video_report(s: dict) -> None:
 
 
 def dataset_summary(rows: list[dict], failures: list[dict], skipped: list[str], seconds: float) -> dict:
-    """Dataset figures: complexity (track-weighted mean of videos), diversity (mean of videos, as
-    the paper defines it), people per frame histogram, tracks, time and cache hits per stage."""
-    weights = np.array([r["tracks_kept"] for r in rows], float)
+    """Dataset figures: complexity (the mean over every trajectory with a visible segment of at
+    least 4 frames, i.e. videos weighted by their count of such trajectories), diversity (mean of
+    videos, as the paper defines it), people per frame histogram, tracks kept / exported,
+    labelled points, exported track lengths, videos that are not trainable, time and cache hits
+    per stage."""
+    weights = np.array([r["complexity_tracks"] for r in rows], float)
     comp = np.array([r["complexity"] for r in rows], float)
     ok = np.isfinite(comp) & (weights > 0)
     people = np.concatenate([np.asarray(r["people_per_frame"], int) for r in rows]) if rows else np.zeros(0, int)
@@ -73,6 +86,10 @@ def dataset_summary(rows: list[dict], failures: list[dict], skipped: list[str], 
         "diversity": float(np.nanmean([r["diversity"] for r in rows])) if rows else float("nan"),
         "people_per_frame_histogram": np.bincount(people).tolist() if people.size else [],
         "tracks": int(sum(r["tracks"] for r in rows)), "tracks_kept": int(sum(r["tracks_kept"] for r in rows)),
+        "tracks_exported": int(sum(r["tracks_exported"] for r in rows)),
+        "labelled_points": int(sum(r["labelled_points"] for r in rows)),
+        "track_length_histogram": _sum_histograms([r["track_length_histogram"] for r in rows]),
+        "not_trainable": [{"name": r["name"], "reason": r["not_trainable_reason"]} for r in rows if not r["trainable"]],
         "seconds_per_stage": {s: round(sum(r["seconds"].get(s, 0.0) for r in rows), 3) for s in stages},
         "cache_hits": int(sum(sum(r["cache_hit"].values()) for r in rows)),
         "stage_runs": int(sum(len(r["cache_hit"]) for r in rows)),
@@ -80,10 +97,67 @@ def dataset_summary(rows: list[dict], failures: list[dict], skipped: list[str], 
     }
 
 
+def _sum_histograms(hists: list[dict]) -> dict:
+    if not hists:
+        return {"bins": [], "counts": []}
+    return {"bins": hists[0]["bins"], "counts": np.sum([h["counts"] for h in hists], axis=0).astype(int).tolist()}
+
+
+def summary_figure_png(summary: dict) -> bytes:
+    """PNG of the dataset summary: people per frame (the paper's histogram), exported track
+    lengths, labelled points and kept share per video, and complexity against diversity with this
+    run beside the paper's datasets."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["videos"]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 8), dpi=90)
+    hist = summary["people_per_frame_histogram"]
+    ax[0, 0].bar(range(len(hist)), hist, color="#4c72b0")
+    ax[0, 0].set(title="people per frame", xlabel="people with a mesh", ylabel="frames")
+    lengths = summary["track_length_histogram"]
+    if lengths["counts"]:
+        edges = lengths["bins"]
+        labels = [f"{a}-{b - 1}" if b < 1 << 29 else f">={a}" for a, b in zip(edges[:-1], edges[1:])]
+        ax[0, 1].bar(labels, lengths["counts"], color="#55a868")
+    ax[0, 1].set(title="exported tracks by labelled-visible frames", xlabel="frames", ylabel="tracks")
+    names = [r["name"] for r in rows]
+    x = np.arange(len(rows))
+    ax[1, 0].bar(x, [r["labelled_points"] for r in rows], color="#8172b2")
+    ax[1, 0].set(title="labelled points and kept share per video", ylabel="labelled points")
+    ax[1, 0].set_xticks(x, names, rotation=30, ha="right", fontsize=7)
+    share = ax[1, 0].twinx()
+    share.plot(x, [r["tracks_kept"] / r["tracks"] if r["tracks"] else 0.0 for r in rows], "o-", color="#c44e52")
+    share.set(ylabel="kept share", ylim=(0, 1))
+    sc = ax[1, 1]
+    for name, (c, d) in PAPER_DATASETS.items():
+        sc.scatter(c, d, marker="s", color="grey")
+        sc.annotate(name, (c, d), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    comp = [r["complexity"] for r in rows]
+    div = [r["diversity"] for r in rows]
+    sc.scatter(comp, div, s=12, color="#dd8452", alpha=0.6, label="videos of this run")
+    if np.isfinite(summary["complexity"]) and np.isfinite(summary["diversity"]):
+        sc.scatter(summary["complexity"], summary["diversity"], marker="*", s=200, color="#dd8452", label="this run")
+    sc.set(title="trajectory complexity vs diversity", xlabel="complexity", ylabel="diversity")
+    sc.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def write_dataset_summary(output_root: Path, summary: dict) -> Path:
+    """``summary.json`` and ``summary.png`` (:func:`summary_figure_png`) in the output root."""
     from anthrotap.export import _staged
 
     path = Path(output_root) / "summary.json"
     with _staged(path) as tmp:
         tmp.write_text(json.dumps(summary, indent=1, default=str))
+    with _staged(path.with_suffix(".png")) as tmp:
+        tmp.write_bytes(summary_figure_png(summary))
     return path

@@ -1,8 +1,8 @@
 """Content-addressed, crash-safe cache of stage results in Zarr v3.
 
-Key: SHA-256 of the canonical JSON of (stage name, stage version, stage config, input keys);
-the root input key is the content hash of the source video, so the same inputs give the same
-key on any machine. An entry is a Zarr group ``<root>/entries/<stage>/<key>.zarr`` holding
+Key: SHA-256 of the canonical JSON of (stage name, code fingerprint, stage config, input keys)
+(:mod:`storage.keys`; what goes in per stage is declared in ``tasks/plan.py``); the root input
+key is the content hash of the source video, so the same inputs give the same key on any machine. An entry is a Zarr group ``<root>/entries/<stage>/<key>.zarr`` holding
 arrays and JSON attributes.
 
 Commit protocol (a reader never sees a partial entry): write the group under
@@ -10,7 +10,11 @@ Commit protocol (a reader never sees a partial entry): write the group under
 (chunks and array metadata), write the ``complete`` marker with those checksums, then rename the
 directory into place (atomic within one file system). If the destination already exists
 (another writer of the same key won), the staging copy is discarded: equal keys mean equal
-contents. Staging directories left by a crash are removed at start
+contents. A forced write (``replace=True``) swaps the new entry in atomically instead
+(``renameat2(RENAME_EXCHANGE)`` on Linux; elsewhere the old one is moved aside first and readers
+that find no entry open the moved-aside one), so a concurrent reader sees the old or the new
+entry and never none; the old one is removed with the crashed writers' staging (its owner is
+this process). Staging directories left by a crash are removed at start
 (:meth:`StageCache.clean_staging`: a writer's host and pid are in the name). Floats use NaN as
 the fill value, so a chunk missing after a crash reads as NaN (and fails verification) instead
 of passing as zeros. Verification hashes the stored files, so it never decompresses.
@@ -42,9 +46,12 @@ from zarr.codecs import BloscCodec
 
 from anthrotap._process import process_alive
 
+from .keys import canonical_json, stage_key
+
 __all__ = ["stage_key", "StageCache", "CacheEntry", "CacheFull", "CorruptEntry", "EntryWriter", "ChunkReader", "canonical_json"]
 
 _MARKER = "anthrotap_complete"
+_ASIDE = ".aside-"  # <stage>/.<key>.aside-<uuid>.zarr: an entry being replaced (non-Linux path)
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
 
 
@@ -91,6 +98,27 @@ def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
         return False
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2`` with ``RENAME_EXCHANGE``); False where the
+    system or file system cannot."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 class CacheFull(OSError):
     """The cache's file system ran out of space (or quota) while an entry was written; nothing
     of that entry was committed and earlier entries are untouched."""
@@ -98,19 +126,6 @@ class CacheFull(OSError):
 
 class CorruptEntry(Exception):
     """A committed entry failed verification (missing marker, checksum mismatch, unreadable)."""
-
-
-def canonical_json(value) -> str:
-    """Canonical JSON: sorted keys, no spaces; pydantic models by their JSON dump."""
-    if hasattr(value, "model_dump"):
-        value = value.model_dump(mode="json")
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
-
-
-def stage_key(stage: str, version: str | int, config, inputs: dict[str, str] | list[str]) -> str:
-    """Hex SHA-256 of the stage name, version, canonical config JSON and input keys."""
-    payload = canonical_json({"stage": stage, "version": str(version), "config": config, "inputs": inputs})
-    return hashlib.sha256(payload.encode()).hexdigest()
 
 
 def _file_checksums(group_dir: Path) -> dict[str, str]:
@@ -310,7 +325,9 @@ class StageCache:
         """
         path = self.path(stage, key)
         if not path.is_dir():
-            raise KeyError(f"{stage}/{key}")
+            path = self._aside(stage, key)  # being replaced right now (no atomic exchange here)
+            if path is None:
+                raise KeyError(f"{stage}/{key}")
         try:
             group = zarr.open_group(str(path), mode="r")
             marker = group.attrs.get(_MARKER)
@@ -337,6 +354,10 @@ class StageCache:
         if marker.get("attrs_checksum") != hashlib.sha256(canonical_json(entry.attrs).encode()).hexdigest():
             raise CorruptEntry(f"{entry.path}: attributes changed after commit")
 
+    def _aside(self, stage: str, key: str) -> Path | None:
+        found = sorted(self.path(stage, key).parent.glob(f".{key}{_ASIDE}*.zarr"))
+        return found[0] if found else None
+
     def verify(self, stage: str, key: str, full: bool = True) -> bool:
         try:
             self.open(stage, key, verify=True, full=full)
@@ -362,16 +383,19 @@ class StageCache:
             shutil.rmtree(trash, ignore_errors=True)
 
     @contextmanager
-    def writing(self, stage: str, key: str) -> Iterator[EntryWriter]:
+    def writing(self, stage: str, key: str, replace: bool = False) -> Iterator[EntryWriter]:
         """Write an entry in staging and commit it atomically when the block ends without error
-        (nothing is committed otherwise). Afterwards :meth:`open` gives the committed entry."""
+        (nothing is committed otherwise). Afterwards :meth:`open` gives the committed entry.
+
+        ``replace``: a committed entry of the same key is replaced (``force``); otherwise it is
+        kept and this one discarded (another writer of the same key won)."""
         staging = self.staging_dir / f"{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.zarr"
         try:
             writer = EntryWriter(zarr.open_group(str(staging), mode="w"))
             yield writer
             writer.close()
             _failpoint(stage, "written")
-            self._commit(staging, writer, stage, key)
+            self._commit(staging, writer, stage, key, replace)
         except OSError as exc:
             if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
                 raise
@@ -382,7 +406,7 @@ class StageCache:
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)
 
-    def _commit(self, staging: Path, writer: EntryWriter, stage: str, key: str) -> None:
+    def _commit(self, staging: Path, writer: EntryWriter, stage: str, key: str, replace: bool = False) -> None:
         attrs = json.loads(canonical_json(writer.attrs))
         group = writer.group
         group.attrs["data"] = attrs
@@ -393,6 +417,9 @@ class StageCache:
         final = self.path(stage, key)
         final.parent.mkdir(parents=True, exist_ok=True)
         _failpoint(stage, "marked")
+        if replace and final.exists():
+            self._replace(staging, final, stage, key)
+            return
         try:
             os.rename(staging, final)
         except OSError:
@@ -400,10 +427,29 @@ class StageCache:
                 raise
             # another writer committed the same key first; equal keys mean equal contents
 
+    def _replace(self, staging: Path, final: Path, stage: str, key: str) -> None:
+        """Put the committed ``staging`` in place of the entry at ``final``; the old entry goes to
+        a staging name owned by this process (removed by :meth:`clean_staging` once it has ended,
+        so that a reader still inside the old entry can finish)."""
+        retired = self.staging_dir / f"replaced_{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.zarr"
+        if _exchange(staging, final):
+            os.rename(staging, retired)  # staging now holds the old entry
+            return
+        aside = final.parent / f".{key}{_ASIDE}{uuid.uuid4().hex}.zarr"
+        os.rename(final, aside)  # readers that miss ``final`` now open ``aside``
+        try:
+            os.rename(staging, final)
+        except OSError:
+            if not final.exists():
+                os.rename(aside, final)  # put the old one back; nothing lost
+                raise
+        os.rename(aside, retired)
+
     def put(self, stage: str, key: str, arrays: dict | None = None, attrs: dict | None = None,
-            chunks: dict | None = None) -> CacheEntry:
-        """Write and commit an entry atomically; returns the committed entry."""
-        with self.writing(stage, key) as out:
+            chunks: dict | None = None, replace: bool = False) -> CacheEntry:
+        """Write and commit an entry atomically (replacing one of the same key if ``replace``);
+        returns the committed entry."""
+        with self.writing(stage, key, replace) as out:
             for name, value in (arrays or {}).items():
                 out.write(name, value, (chunks or {}).get(name))
             out.attrs.update(attrs or {})
@@ -413,7 +459,7 @@ class StageCache:
         """Committed and broken entries: stage, key, bytes, complete."""
         rows = []
         for stage_dir in sorted(p for p in self.entries_dir.iterdir() if p.is_dir()):
-            for path in sorted(stage_dir.glob("*.zarr")):
+            for path in sorted(p for p in stage_dir.glob("*.zarr") if not p.name.startswith(".")):
                 key = path.name[:-5]
                 size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
                 rows.append({"stage": stage_dir.name, "key": key, "bytes": size,

@@ -2,12 +2,7 @@
 
 from pydantic import BaseModel
 
-__all__ = ["StageRef", "STAGE_VERSIONS"]
-
-#: Bump a stage's version when its code changes the meaning of its output: keys change, so old
-#: entries are no longer used (and ``anthrotap cache gc`` removes them).
-STAGE_VERSIONS = {"decode": 1, "mesh_recovery": 1, "projection": 1, "visibility": 2, "flow": 2, "filtering": 2,
-                  "metrics": 1, "export": 1}
+__all__ = ["StageRef"]
 
 
 class StageRef(BaseModel):

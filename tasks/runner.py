@@ -4,9 +4,9 @@ import logging
 import time
 from typing import Callable
 
-from storage import StageCache, stage_key
+from storage import StageCache
 
-from .refs import STAGE_VERSIONS, StageRef
+from .refs import StageRef
 
 __all__ = ["run_stage", "open_input"]
 
@@ -33,22 +33,20 @@ def _mark(stage: str, hit: bool) -> None:
         pass
 
 
-def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | str],
-              compute: Callable, force: bool = False, streaming: bool = False) -> StageRef:
-    """Return the committed entry for (stage, version, config, inputs), computing it if needed.
+def run_stage(cache_root: str, stage: str, key: str, compute: Callable, force: bool = False,
+              streaming: bool = False) -> StageRef:
+    """Return the committed entry ``stage``/``key``, computing it if needed.
 
-    ``config`` and ``inputs`` come from :func:`tasks.plan.stage_config` and
-    :func:`tasks.plan.stage_inputs`, so that planned and computed keys agree.
+    ``key`` comes from :func:`tasks.plan.stage_key_for`, so that planned and computed keys agree.
 
     ``compute(cache)`` returns (arrays, attrs); it is called only on a miss (or when forced),
-    and a corrupt committed entry counts as a miss (it is deleted and recomputed).
+    and a corrupt committed entry counts as a miss (it is deleted and recomputed). ``force``
+    recomputes and replaces the committed entry (readers see the old or the new one, never none).
     With ``streaming``, ``compute(cache, out)`` writes into an :class:`storage.EntryWriter`
     instead (``out.append`` block by block, ``out.attrs``): frames and flows never sit whole in
     memory. Either way the entry is committed only when ``compute`` returns.
     """
     cache = StageCache(cache_root)
-    keys = {name: (ref.key if isinstance(ref, StageRef) else str(ref)) for name, ref in inputs.items()}
-    key = stage_key(stage, STAGE_VERSIONS[stage], config, keys)
     log = _logger()
     start = time.perf_counter()
     if not force and cache.get_valid(stage, key) is not None:
@@ -56,11 +54,11 @@ def run_stage(cache_root: str, stage: str, config, inputs: dict[str, StageRef | 
         _mark(stage, True)
         return StageRef(stage=stage, key=key, hit=True, seconds=time.perf_counter() - start)
     if streaming:
-        with cache.writing(stage, key) as out:
+        with cache.writing(stage, key, replace=force) as out:
             compute(cache, out)
     else:
         arrays, attrs = compute(cache)
-        cache.put(stage, key, arrays, attrs)
+        cache.put(stage, key, arrays, attrs, replace=force)
     seconds = time.perf_counter() - start
     log.info("%s: computed %s in %.2f s", stage, key[:12], seconds)
     _mark(stage, False)
