@@ -22,5 +22,7 @@ deployments:
     parameters:
       params:
         letsdance_root: data/letsdance_sample
+        # the sample is cut from a 30 fps clip; real Let's Dance frames: leave out (10 fps, as AnthroTAP reads them)
+        letsdance_fps: 30
         output_root: outputs/letsdance
         cache_root: .cache/stages

@@ -65,7 +65,9 @@ def annotate_video(path, out_root, config: AnnotateConfig | None = None, name: s
                        filtering=config.filtering)
     tracks = annotation.projected.tracks
     label_visible = annotation.label_visible
-    outputs = timed("export", export_video_labels, out_root, name, frames, fps, tracks, label_visible, config.export)
+    projected = annotation.projected
+    outputs = timed("export", export_video_labels, out_root, name, frames, fps, tracks, label_visible, config.export,
+                    person=projected.person, vertex=projected.vertex, body_model=meshes.body_model)
     if meshes.n_people:
         outputs["mesh_overlay"] = str(timed("mesh_overlay", write_mesh_overlay_video, out_root / "meshes" / f"{name}.mp4",
                                             frames, meshes.overlay_points(), meshes.tracked, fps))
@@ -80,6 +82,7 @@ def annotate_video(path, out_root, config: AnnotateConfig | None = None, name: s
         "flagged_frames": int(meshes.flagged.sum()),
         "fit_residual_px_median": float(np.nanmedian(meshes.residual_px)) if np.isfinite(meshes.residual_px).any() else None,
         "tracks": int(tracks.shape[0]), "tracks_kept": int(annotation.filtered.keep.sum()),
+        "trainable": bool(frames.shape[0] >= config.export.min_training_frames),
         "complexity": float(trajectory_complexity(tracks, label_visible, (H, W))),
         "diversity": float(trajectory_diversity(tracks, label_visible, (H, W))),
         "mesh_recovery_stats": meshes.stats, "seconds": seconds, "outputs": outputs,

@@ -55,6 +55,7 @@ def demo(
 def annotate(
     paths: list[Path] = typer.Argument(None, help="video files or frame folders"),
     letsdance: Path = typer.Option(None, help="a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)"),
+    letsdance_fps: float = typer.Option(10.0, help="frame rate of the Let's Dance frames (AnthroTAP reads them at 10)"),
     out: Path = typer.Option(Path("outputs/annotate"), help="output root"),
     cache: Path = typer.Option(Path(".cache/stages"), help="stage cache root (Zarr)"),
     config: Path = typer.Option(None, help="JSON file with AnnotateConfig fields (every stage's settings)"),
@@ -66,6 +67,7 @@ def annotate(
     tau_dist: float = typer.Option(None, help="filtering: tau_dist"),
     tau_ratio: float = typer.Option(None, help="filtering: tau_ratio"),
     force: list[str] = typer.Option(None, help="recompute this stage even if cached (repeatable)"),
+    tapvid: bool = typer.Option(False, "--tapvid", help="also write TAP-Vid pickles (per clip, and tapvid_dataset.pkl)"),
 ) -> None:
     """Run the Prefect flow ``annotate`` on videos without a deployment (progress bar per video)."""
     import os
@@ -78,12 +80,13 @@ def annotate(
         cfg = _annotate_config(config, backend, precomputed, smpl_model, max_side, max_frames, tau_dist, tau_ratio)
     sources = discover_inputs([str(p) for p in paths or []])
     if letsdance:
-        sources += discover_letsdance(letsdance)[0]
+        sources += discover_letsdance(letsdance, letsdance_fps)[0]
     if not sources:
         raise typer.BadParameter("give video files, frame folders or --letsdance ROOT")
-    from flows.annotate import AnnotateParameters, annotate_sources
+    from flows.annotate import AnnotateParameters, annotate_sources, effective
 
-    params = AnnotateParameters(output_root=str(out), cache_root=str(cache), config=cfg, force=list(force or []))
+    params = effective(AnnotateParameters(output_root=str(out), cache_root=str(cache), config=cfg,
+                                          force=list(force or []), tapvid=tapvid))
     import time
 
     from flows.report import dataset_summary, write_dataset_summary
@@ -98,9 +101,16 @@ def annotate(
                 typer.echo(f"\nFAILED {f['name']}: {f['error']}", err=True)
             for v in summary["videos"]:
                 hits = sum(v["cache_hit"].values())
+                where = v["outputs"]["labels"] if v["trainable"] else f"not trainable: {v['not_trainable_reason']}"
                 typer.echo(f"\n{v['name']}: {v['frames']} frames, {v['people']} people, {v['tracks_kept']}/{v['tracks']}"
-                           f" tracks kept, {hits}/{len(v['cache_hit'])} stages cached -> {v['outputs']['labels']}")
+                           f" tracks kept, {v['tracks_exported']} exported ({v['labelled_points']} labelled points), "
+                           f"{hits}/{len(v['cache_hit'])} stages cached -> {where}")
     total = dataset_summary(rows, failures, [], time.perf_counter() - start)
+    if params.config.export.tapvid_pickle and rows:
+        from .export import merge_tapvid_pickles
+
+        total["tapvid_dataset"] = str(merge_tapvid_pickles(out / "tapvid_dataset.pkl",
+                                                           [r["outputs"]["tapvid"] for r in rows]))
     typer.echo(f"{len(rows)} videos done, {len(failures)} failed; summary {write_dataset_summary(out, total)}")
     raise typer.Exit(1 if failures else 0)
 
@@ -195,6 +205,7 @@ def cache_verify(cache: Path = CACHE_OPT, delete: bool = typer.Option(False, hel
 def cache_gc(
     paths: list[Path] = typer.Argument(None, help="the videos whose current entries to keep"),
     letsdance: Path = typer.Option(None, help="a Let's Dance root whose current entries to keep"),
+    letsdance_fps: float = typer.Option(10.0, help="frame rate those runs gave the Let's Dance frames"),
     out: Path = typer.Option(Path("outputs/annotate"), help="output root used by those runs"),
     config: Path = typer.Option(None, help="AnnotateConfig JSON of the runs to keep (default config if absent)"),
     cache: Path = CACHE_OPT,
@@ -209,7 +220,7 @@ def cache_gc(
     from tasks.plan import plan_keys
 
     cfg = AnnotateConfig(**(json.loads(config.read_text()) if config else {}))
-    sources = discover_inputs([str(p) for p in paths or []]) + (discover_letsdance(letsdance)[0] if letsdance else [])
+    sources = discover_inputs([str(p) for p in paths or []]) + (discover_letsdance(letsdance, letsdance_fps)[0] if letsdance else [])
     keep = {(stage, key) for s in sources for stage, key in plan_keys(s, cfg, out).items()}
     store = StageCache(cache)
     doomed = [(r["stage"], r["key"]) for r in store.entries() if (r["stage"], r["key"]) not in keep]

@@ -8,8 +8,9 @@ from .video import DecodeConfig, read_frames
 
 __all__ = ["make_letsdance_sample", "SAMPLE_CLIPS"]
 
-#: (clip id, first frame, end frame) cut from the 230-frame Sports2D demo clip.
-SAMPLE_CLIPS = (("demo_a", 0, 90), ("demo_b", 140, 230))
+#: (clip id, first frame, end frame) cut from the 230-frame Sports2D demo clip: two clips of 115
+#: frames, each long enough for the AnthroTAP loader (95 frames: 48-frame windows at dilation 2).
+SAMPLE_CLIPS = (("demo_a", 0, 115), ("demo_b", 115, 230))
 
 
 def make_letsdance_sample(video, root, category: str = "sports2d", max_side: int = 640, clips=SAMPLE_CLIPS) -> Path:

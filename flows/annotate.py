@@ -100,6 +100,7 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     cache = StageCache(root)
     summary = {"name": source.name, **cache.open("metrics", mt.key).attrs,
                "outputs": cache.open("export", e.key).attrs["outputs"],
+               "keys": {s: r.key for s, r in refs.items()},
                "seconds": {s: round(r.seconds, 3) for s, r in refs.items()},
                "cache_hit": {s: r.hit for s, r in refs.items()}}
     video_report(summary)

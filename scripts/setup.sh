@@ -38,4 +38,4 @@ if [ ! -f data/samples/sports2d_demo.mp4 ]; then
   rm -rf "$tmp"
 fi
 # ... and laid out like a Let's Dance root: the letsdance deployment's default input.
-[ -f data/letsdance_sample/rgb/sports2d/demo_b_0090.jpg ] || .venv/bin/anthrotap make-sample
+[ -f data/letsdance_sample/rgb/sports2d/demo_b_0115.jpg ] || .venv/bin/anthrotap make-sample

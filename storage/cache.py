@@ -51,6 +51,7 @@ from .keys import canonical_json, stage_key
 __all__ = ["stage_key", "StageCache", "CacheEntry", "CacheFull", "CorruptEntry", "EntryWriter", "ChunkReader", "canonical_json"]
 
 _MARKER = "anthrotap_complete"
+_OPEN_ATTEMPTS = 5  # look-ups of an entry that a forced replacement moves while it is opened
 _ASIDE = ".aside-"  # <stage>/.<key>.aside-<uuid>.zarr: an entry being replaced (non-Linux path)
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
 
@@ -96,6 +97,15 @@ def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
         return _file_stats(group_dir, stats) == {rel: list(v) for rel, v in stats.items()}
     except FileNotFoundError:
         return False
+
+
+def path_exists_soon(path: Path) -> bool:
+    """True if ``path`` exists, also when a replacement (move-aside, then rename in) is between its
+    two renames right now: looks again once after the other writer's next step."""
+    if path.is_dir():
+        return True
+    time.sleep(0)  # yield to a replacing thread; another process finishes its two renames in microseconds
+    return path.is_dir()
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -323,16 +333,24 @@ class StageCache:
         ``verify``: check the stored files against the commit's checksums; files whose size and
         modification time are unchanged are trusted unless ``full`` (``anthrotap cache verify``).
         """
-        path = self.path(stage, key)
-        if not path.is_dir():
-            path = self._aside(stage, key)  # being replaced right now (no atomic exchange here)
-            if path is None:
-                raise KeyError(f"{stage}/{key}")
-        try:
-            group = zarr.open_group(str(path), mode="r")
-            marker = group.attrs.get(_MARKER)
-        except Exception as exc:
-            raise CorruptEntry(f"{path}: unreadable ({exc})") from exc
+        for attempt in range(_OPEN_ATTEMPTS):
+            path = self.path(stage, key)
+            if not path.is_dir():
+                path = self._aside(stage, key)  # being replaced right now (no atomic exchange here)
+                if path is None:
+                    if attempt == 0 and not path_exists_soon(self.path(stage, key)):
+                        raise KeyError(f"{stage}/{key}")
+                    continue
+            try:
+                group = zarr.open_group(str(path), mode="r")
+                marker = group.attrs.get(_MARKER)
+                break
+            except Exception as exc:
+                if attempt + 1 < _OPEN_ATTEMPTS:
+                    continue  # e.g. moved by a replacement between the look-up and the open: look again
+                raise CorruptEntry(f"{path}: unreadable ({exc})") from exc
+        else:
+            raise KeyError(f"{stage}/{key}")
         if not marker:
             raise CorruptEntry(f"{path}: no completion marker")
         entry = CacheEntry(stage, key, path, group)

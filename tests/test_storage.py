@@ -13,13 +13,17 @@ from storage import CorruptEntry, StageCache, stage_key
 
 
 def test_keys_are_deterministic_and_change_with_every_part():
-    base = stage_key("filtering", 1, FilterParams(), {"flow": "a", "projection": "b"})
-    assert base == stage_key("filtering", 1, FilterParams(), {"projection": "b", "flow": "a"})  # order-free
+    code = {"digest": "d1", "libraries": {"numpy": "2.0"}, "models": {}}
+    base = stage_key("filtering", code, FilterParams(), {"flow": "a", "projection": "b"})
+    assert base == stage_key("filtering", dict(reversed(list(code.items()))), FilterParams(),
+                             {"projection": "b", "flow": "a"})  # order-free
     assert len(base) == 64
-    assert base != stage_key("filtering", 2, FilterParams(), {"flow": "a", "projection": "b"})
-    assert base != stage_key("filtering", 1, FilterParams(tau_dist=2.0), {"flow": "a", "projection": "b"})
-    assert base != stage_key("filtering", 1, FilterParams(), {"flow": "c", "projection": "b"})
-    assert base != stage_key("metrics", 1, FilterParams(), {"flow": "a", "projection": "b"})
+    assert base != stage_key("filtering", {**code, "digest": "d2"}, FilterParams(), {"flow": "a", "projection": "b"})
+    assert base != stage_key("filtering", {**code, "libraries": {"numpy": "2.1"}}, FilterParams(),
+                             {"flow": "a", "projection": "b"})
+    assert base != stage_key("filtering", code, FilterParams(tau_dist=2.0), {"flow": "a", "projection": "b"})
+    assert base != stage_key("filtering", code, FilterParams(), {"flow": "c", "projection": "b"})
+    assert base != stage_key("metrics", code, FilterParams(), {"flow": "a", "projection": "b"})
 
 
 def test_put_open_roundtrip(tmp_path):
@@ -144,3 +148,49 @@ def test_a_failing_streamed_write_commits_nothing(tmp_path):
             raise RuntimeError("decoder died")
     assert not cache.exists("decode", "f" * 64)
     assert list(cache.staging_dir.iterdir()) == []
+
+
+def test_replace_swaps_the_entry_in_and_plain_commit_keeps_the_first(tmp_path):
+    cache = StageCache(tmp_path)
+    cache.put("filtering", "k", {"x": np.zeros(3)}, {"v": "old"})
+    cache.put("filtering", "k", {"x": np.ones(3)}, {"v": "second writer"})  # same key, not forced: first wins
+    assert cache.open("filtering", "k").attrs == {"v": "old"}
+    cache.put("filtering", "k", {"x": np.full(3, 2.0)}, {"v": "new"}, replace=True)  # force
+    entry = cache.open("filtering", "k", verify=True, full=True)
+    assert entry.attrs == {"v": "new"} and (entry.array("x") == 2).all()
+    assert [r["key"] for r in cache.entries()] == ["k"]
+    retired = [p.name for p in cache.staging_dir.iterdir()]
+    assert len(retired) == 1 and retired[0].startswith("replaced_filtering-")  # the old entry, owned by this process
+    assert cache.clean_staging(older_than_s=3600) == 0  # kept while its owner runs: a reader may be inside it
+    cache.clean_staging(older_than_s=0.0)
+    assert not any(cache.staging_dir.iterdir())
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["renameat2", "move-aside"])
+def test_readers_never_miss_an_entry_while_it_is_replaced(tmp_path, monkeypatch, exchange):
+    import storage.cache as cache_module
+
+    if not exchange:  # file systems / systems without RENAME_EXCHANGE take the move-aside path
+        monkeypatch.setattr(cache_module, "_exchange", lambda a, b: False)
+    cache = StageCache(tmp_path)
+    cache.put("flow", "k", {"x": np.zeros(1000)}, {"v": -1})
+    stop, seen, errors = threading.Event(), set(), []
+
+    def read():
+        while not stop.is_set():
+            try:
+                seen.add(cache.open("flow", "k").attrs["v"])
+            except Exception as exc:  # KeyError would mean "no entry" for an instant
+                errors.append(repr(exc))
+
+    readers = [threading.Thread(target=read) for _ in range(3)]
+    for r in readers:
+        r.start()
+    for i in range(40):
+        cache.put("flow", "k", {"x": np.full(1000, float(i))}, {"v": i}, replace=True)
+    stop.set()
+    for r in readers:
+        r.join()
+    assert errors == []
+    assert cache.open("flow", "k", verify=True, full=True).attrs == {"v": 39}
+    assert len(seen) > 1
