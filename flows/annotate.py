@@ -12,7 +12,7 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.sources import LETSDANCE_FPS, VideoSource, discover_inputs, discover_letsdance
@@ -41,10 +41,19 @@ class AnnotateParameters(BaseModel):
     config: AnnotateConfig = AnnotateConfig()
     concurrency: int = Field(2, ge=1, le=16, description="stage tasks of one video run in parallel up to this "
                                                          "(flow beside mesh recovery)")
-    force: list[str] = Field(default_factory=list, description=f"stages to recompute even if cached: {STAGES}")
+    force: list[str] = Field(default_factory=list, description=f"stages to recompute even if cached, and the stages "
+                                                                f"after them: {STAGES}")
     max_videos: int | None = Field(None, ge=1, description="only the first videos (sorted by name)")
     workers: int = Field(0, ge=0, le=64, description="0: videos one after another (a subflow each); n: videos fanned "
                                                      "out over n Dask worker processes on this machine")
+
+    @field_validator("force")
+    @classmethod
+    def _known_stages(cls, value: list[str]) -> list[str]:
+        unknown = sorted(set(value) - set(STAGES))
+        if unknown:
+            raise ValueError(f"unknown stages {unknown}; expected any of {list(STAGES)}")
+        return value
 
 
 def _sources(params: AnnotateParameters) -> tuple[list[VideoSource], list[str]]:
@@ -80,7 +89,10 @@ def annotate_video_task(source: VideoSource, params: AnnotateParameters) -> dict
 
 def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> dict:
     """The stage graph of one video: as Prefect tasks (subflow) or their plain functions (inline)."""
-    root, cfg, force = params.cache_root, params.config, set(params.force)
+    from tasks.plan import downstream
+
+    root, cfg = params.cache_root, params.config
+    force = set(params.force) | {d for s in params.force for d in downstream(s)}  # what follows a forced stage
     call = (lambda t: t.fn) if inline else (lambda t: t)
     d = call(decode)(root, source, cfg, "decode" in force)
     beside = not inline and params.concurrency > 1

@@ -38,11 +38,26 @@ def server():
         yield get_current_settings().api.url
 
 
+#: Frames of the real clip the flow tests run on: two people in view, ~200 exported tracks and
+#: ~7,600 labelled points at 320 px, and long enough (100 >= 95 frames) to be trainable.
+CLIP_FRAMES = (60, 160)
+
+
 @pytest.fixture(scope="session")
 def clip(sample_video, tmp_path_factory):
-    """The first 24 frames of the real clip at 320 px as a small file (fast stages)."""
+    """100 frames of the real clip at 320 px as a small file (the flow and fault tests)."""
+    from anthrotap.export import write_video
+    from anthrotap.video import DecodeConfig, read_frames
+
+    frames, fps = read_frames(sample_video, DecodeConfig(max_frames=CLIP_FRAMES[1], max_side=320))
+    return write_video(tmp_path_factory.mktemp("clip") / "clip.mp4", frames[CLIP_FRAMES[0]:], fps)
+
+
+@pytest.fixture(scope="session")
+def short_clip(sample_video, tmp_path_factory):
+    """The first 24 frames of the real clip at 320 px: too short for the training loader."""
     from anthrotap.export import write_video
     from anthrotap.video import DecodeConfig, read_frames
 
     frames, fps = read_frames(sample_video, DecodeConfig(max_frames=24, max_side=320))
-    return write_video(tmp_path_factory.mktemp("clip") / "clip.mp4", frames, fps)
+    return write_video(tmp_path_factory.mktemp("short") / "short.mp4", frames, fps)
