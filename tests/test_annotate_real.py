@@ -47,8 +47,9 @@ def test_in_process_annotate_video_without_prefect(sample_video, tmp_path):
     from anthrotap.annotate import AnnotateConfig, annotate_video
     from anthrotap.video import DecodeConfig
 
-    summary = annotate_video(sample_video, tmp_path, AnnotateConfig(decode=DecodeConfig(max_side=320, max_frames=40)))
-    assert summary["frames"] == 40 and summary["people"] >= 1
+    summary = annotate_video(sample_video, tmp_path, AnnotateConfig(decode=DecodeConfig(max_side=320, max_frames=40),
+                                                                     export={"min_training_frames": 40}))
+    assert summary["frames"] == 40 and summary["people"] >= 1 and summary["trainable"]
     record = load_training_npy(summary["outputs"]["labels"])
     assert record["tracks"].shape[0] == 40 and np.isfinite(record["tracks"]).all()
     assert json.loads((tmp_path / "summary" / "sports2d_demo.json").read_text())["name"] == "sports2d_demo"

@@ -36,13 +36,17 @@ def test_training_record_is_frames_major_with_occlusion():
     assert rec["video_size"] == (32, 48) and rec["video_path"] == "videos/a.mp4"
 
 
-def test_tapvid_entry_normalised():
-    tracks, vis = labels(T=4)
-    video = np.zeros((4, 32, 48, 3), np.uint8)
+def test_tapvid_entry_pinned_values():
+    """TAP-Vid DAVIS stores points in [0, 1] with the image edges at 0 and 1 (its readers scale by
+    (W, H)); our tracks have pixel centres at integers. Values by hand for a 4 x 2 image."""
+    video = np.zeros((2, 2, 4, 3), np.uint8)  # T=2, H=2, W=4
+    tracks = np.array([[[0.0, 0.0], [3.0, 1.0]],  # the first pixel's centre, then the last pixel's
+                       [[-0.5, -0.5], [np.nan, np.nan]]])  # the top-left corner, then unlabelled
+    vis = np.array([[True, True], [True, False]])
     e = tapvid_entry(video, tracks, vis)
-    assert e["points"].shape == (5, 4, 2) and e["occluded"].shape == (5, 4)
-    np.testing.assert_allclose(e["points"][..., 0], (tracks[..., 0] + 0.5) / 48, rtol=1e-6)
-    np.testing.assert_array_equal(e["occluded"], ~vis)
+    np.testing.assert_allclose(e["points"], [[[0.125, 0.25], [0.875, 0.75]], [[0.0, 0.0], [0.0, 0.0]]], atol=1e-7)
+    np.testing.assert_array_equal(e["occluded"], [[False, False], [False, True]])
+    assert e["points"].dtype == np.float32 and e["occluded"].dtype == bool and e["video"].dtype == np.uint8
 
 
 def test_export_writes_consistent_files(tmp_path):
@@ -50,11 +54,16 @@ def test_export_writes_consistent_files(tmp_path):
     video = np.random.default_rng(1).integers(0, 255, (T, H, W, 3), dtype=np.uint8)
     tracks, vis = labels(N=6, T=T)
     vis[0] = False  # never visible: dropped (fewer than min_visible_frames)
-    out = export_video_labels(tmp_path, "../evil/name", video, 10.0, tracks, vis, ExportConfig(tapvid_pickle=True))
+    out = export_video_labels(tmp_path, "../evil/name", video, 10.0, tracks, vis,
+                              ExportConfig(tapvid_pickle=True, min_training_frames=T), person=np.arange(6) // 3,
+                              vertex=np.arange(6) * 10, body_model="anny")
     assert out["tracks_exported"] == 5
     for key in ("video", "labels", "overlay", "tapvid"):
         assert str(tmp_path) in out[key]
     rec = load_training_npy(out["labels"])
+    np.testing.assert_array_equal(rec["person"], [0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(rec["vertex"], [10, 20, 30, 40, 50])
+    assert rec["body_model"] == "anny"
     decoded, _ = read_frames(tmp_path / rec["video_path"])
     assert rec["tracks"].shape[0] == decoded.shape[0] == T  # T matches the video it points to
     overlay, _ = read_frames(out["overlay"])
@@ -63,6 +72,33 @@ def test_export_writes_consistent_files(tmp_path):
         entries = pickle.load(fh)
     assert list(entries) == ["evil_name"] and entries["evil_name"]["video"].shape == (T, H, W, 3)
     assert not list(tmp_path.rglob("*.partial*"))
+
+
+def test_label_record_keeps_the_loader_contract():
+    """The AnthroTAP loader (locotrack_pytorch/data/human_data.py) reads tracks, occlusion,
+    video_size and video_path by name; the per-track extras are additional keys of the same dict."""
+    tracks, vis = labels(N=3, T=6)
+    rec = training_record(tracks, vis, (32, 48), "videos/a.mp4", person=[0, 0, 1], vertex=[5, 6, 7],
+                          body_model="anny")
+    assert {"tracks", "occlusion", "video_size", "video_path"} <= set(rec)
+    assert set(rec) - {"tracks", "occlusion", "video_size", "video_path"} == {"person", "vertex", "body_model"}
+    T, N, _ = rec["tracks"].shape
+    assert rec["occlusion"].shape == (T, N) and rec["person"].shape == rec["vertex"].shape == (N,)
+    with pytest.raises(ValueError, match="person"):
+        training_record(tracks, vis, (32, 48), "v.mp4", person=[0, 1])
+
+
+def test_a_video_shorter_than_the_minimum_gets_no_label_file(tmp_path):
+    T = 10
+    video = np.zeros((T, 8, 8, 3), np.uint8)
+    tracks, vis = labels(N=2, T=T)
+    stale = tmp_path / "labels" / "v.npy"
+    stale.parent.mkdir()
+    stale.write_bytes(b"an older run's labels")
+    out = export_video_labels(tmp_path, "v", video, 10.0, tracks, vis, ExportConfig(min_training_frames=11))
+    assert "labels" not in out and not stale.exists() and "video" in out
+    out = export_video_labels(tmp_path, "v", video, 10.0, tracks, vis, ExportConfig(min_training_frames=10))
+    assert load_training_npy(out["labels"])["tracks"].shape[0] == T
 
 
 @pytest.mark.parametrize("name, stem", [("a/b/../c", "a_b_.._c"), ("..", None), ("clip 01.mp4", "clip_01.mp4")])

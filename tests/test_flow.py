@@ -43,8 +43,8 @@ def test_stored_flow_is_quantised_to_a_64th_of_a_pixel():
     np.testing.assert_array_equal(q.astype(np.float32) * 64, np.round(q.astype(np.float32) * 64))
 
 
-def test_quantised_flows_equal_quantising_the_float32_flows():
-    from anthrotap.flow import compute_flows, quantise_flow
+def test_quantised_flows_are_the_float32_flows_on_a_64th_pixel_grid():
+    from anthrotap.flow import compute_flows
 
     rng = np.random.default_rng(1)
     base = (rng.uniform(0, 255, (40, 60))).astype(np.uint8)
@@ -52,5 +52,9 @@ def test_quantised_flows_equal_quantising_the_float32_flows():
     f32 = compute_flows(frames)
     f16 = compute_flows(frames, quantised=True)
     for a, b in zip(f32, f16):
-        assert b.dtype == np.float16
-        np.testing.assert_array_equal(quantise_flow(a), b)
+        assert b.dtype == np.float16 and b.shape == a.shape
+        b = b.astype(np.float64)
+        assert np.abs(b - a).max() <= 1 / 128 + 1e-6  # half a grid step
+        assert (b * 64 == np.round(b * 64)).all()  # on the grid
+    # a 2 px shift to the right is found as +2 px in x (DIS on a textured image), a check of the values
+    assert abs(float(np.median(f16[0][1][5:-5, 5:-5, 0])) - 1.0) < 0.25

@@ -93,7 +93,8 @@ def smpl_file(tmp_path_factory):
     nearest = np.argmin(((v[:, None] - joints[None]) ** 2).sum(-1), 1)
     weights = np.eye(24)[nearest]
     J_reg = weights.T / weights.sum(0)[:, None]
-    arrays = {"v_template": v, "shapedirs": rng.normal(size=(6890, 3, 10)) * 0.01, "posedirs": np.zeros((6890, 3, 207)),
+    arrays = {"v_template": v, "shapedirs": rng.normal(size=(6890, 3, 10)) * 0.01,
+              "posedirs": rng.normal(size=(6890, 3, 207)) * 0.02,  # non-zero pose blend shapes
               "J_regressor": J_reg, "weights": weights, "kintree_table": np.array([SMPL_PARENTS, list(range(24))]),
               "f": rng.integers(0, 6890, (13776, 3))}
     path = tmp_path_factory.mktemp("smpl") / "smpl_generated.npz"
@@ -117,8 +118,9 @@ def test_phalp_results_through_smpl(smpl_file):
         results[f"frame_{t:04d}.jpg"] = entry
     schema = convert_phalp(results, (H, W))
     assert len(schema["frame"]) == 7  # person 9 not detected in frame 2
-    S = 640
-    np.testing.assert_allclose(schema["intrinsics"], [5000 * S / 256, 5000 * S / 256, 320 - 0.5, 320 - 140 - 0.5])
+    # by hand: the 640 x 640 padded square is PHALP's 256 px frame scaled 2.5x: f = 5000 * 2.5 = 12500;
+    # its centre 128 * 2.5 = 320 is x = 320, y = 320 - 140 (top padding) in continuous pixels
+    np.testing.assert_allclose(schema["intrinsics"], [12500.0, 12500.0, 319.5, 179.5])
     go_back = schema["global_orient"][0]
     np.testing.assert_allclose(go_back, truth[0][2], atol=1e-5)
     schema["format"] = HMR_FORMAT
@@ -127,9 +129,10 @@ def test_phalp_results_through_smpl(smpl_file):
     assert meshes.tracked.sum() == 7 and not meshes.tracked[1, 2]
     assert np.isfinite(meshes.vertices[meshes.tracked]).all()
     # root translation lands where PHALP's padded-square camera puts it
+    # by hand: in the 256 px frame x = 128 + 5000 * 0.1 / 8 = 190.5, y = 128 + 5000 * 0.2 / 8 = 253;
+    # x 2.5 -> 476.25, 632.5; less the top padding 140 -> y 492.5; raster (centres at integers) -0.5
     xy, _ = project(np.array([[0.1, 0.2, 8.0]]), meshes.intrinsics)
-    expected_x = (5000 * 0.1 / 8.0 + 128) * S / 256 - (S - W) / 2 - 0.5
-    np.testing.assert_allclose(xy[0, 0], expected_x, atol=1e-3)
+    np.testing.assert_allclose(xy[0], [475.75, 492.0], atol=1e-3)
 
 
 def test_smpl_rest_pose_is_the_template_plus_translation(smpl_file):
@@ -145,6 +148,37 @@ def test_smpl_rest_pose_is_the_template_plus_translation(smpl_file):
         SmplModel(official)
 
 
+def _intrinsics(schema, W, H):
+    from anthrotap.camera import Intrinsics
+
+    fx, fy, cx, cy = schema["intrinsics"]
+    return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=W, height=H)
+
+
+def test_smpl_pose_blend_shapes_are_applied_in_the_rest_frame(smpl_file):
+    """Against the SMPL formula by hand (not smplx): a vertex skinned to the root alone, with the
+    root unrotated, moves by its pose blend shapes sum_k P[v, :, k] (R_j - I)_k only."""
+    from anthrotap.smpl_model import SmplModel
+
+    path, arrays = smpl_file
+    model = SmplModel(path)
+    body_pose = np.zeros((1, 23, 3))
+    body_pose[0, 2] = [0.0, 0.0, 0.7]  # joint 3 about z
+    body_pose[0, 10] = [0.4, 0.0, 0.0]  # joint 11 about x
+    v = model.posed_vertices(body_pose, np.zeros((1, 10)), np.zeros((1, 3)), np.array([[0.0, 0.0, 5.0]]))[0]
+    feature = np.zeros((23, 3, 3))
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    feature[2] = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]) - np.eye(3)
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    feature[10] = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]]) - np.eye(3)
+    root_only = np.flatnonzero(arrays["weights"][:, 0] == 1)
+    assert len(root_only) > 50
+    expected = arrays["v_template"][root_only] + arrays["posedirs"][root_only] @ feature.ravel() + [0, 0, 5.0]
+    np.testing.assert_allclose(v[root_only], expected, atol=1e-4)
+    offsets = np.abs(arrays["posedirs"][root_only] @ feature.ravel())
+    assert offsets.max() > 0.01  # the blend shapes moved them measurably
+
+
 def test_tokenhmr_camera_puts_the_root_at_the_crop_position():
     s, tx, ty, cx, cy, b = 0.8, 0.1, -0.2, 400.0, 150.0, 120.0
     out = {"frame": np.array([0]), "person": np.array([0]), "pred_cam": np.array([[s, tx, ty]]),
@@ -155,9 +189,10 @@ def test_tokenhmr_camera_puts_the_root_at_the_crop_position():
     f = schema["intrinsics"][0]
     assert f == pytest.approx(5000 / 256 * 640)
     X, Y, Z = schema["transl"][0]
-    # weak perspective of the crop: the root sits at centre + t * s * b / 2 (continuous pixels)
-    assert f * X / Z + schema["intrinsics"][2] + 0.5 == pytest.approx(cx + tx * s * b / 2, abs=1e-3)
-    assert f * Y / Z + schema["intrinsics"][3] + 0.5 == pytest.approx(cy + ty * s * b / 2, abs=1e-3)
+    # by hand: the root sits at the crop centre + t * s * b / 2 = 400 + 0.1 * 0.8 * 60 = 404.8 and
+    # 150 - 0.2 * 0.8 * 60 = 140.4 (continuous pixels; raster 404.3, 139.9)
+    xy, _ = project(np.array([[X, Y, Z]]), _intrinsics(schema, 640, 360))
+    np.testing.assert_allclose(xy[0], [404.3, 139.9], atol=1e-3)
     np.testing.assert_allclose(rotmat_to_rotvec(_rotmat([0.3, 0, 0])), [0.3, 0, 0], atol=1e-6)
 
 

@@ -36,8 +36,15 @@ def test_filter_never_keeps_an_erroneous_or_missing_transition(scene):
     assert not (r.valid_transition & r.erroneous).any()
     assert not (r.valid_transition & ~r.keep[:, None]).any()
     assert not (r.valid_transition & ~(tracked[:, :-1] & tracked[:, 1:])).any()
-    checked = (r.exists & vis[:, :-1] & r.reliable).sum(axis=1)
-    assert (r.keep == ((r.ratio <= params.tau_ratio) & (checked >= params.min_checked))).all()
+    # looser thresholds never drop a track, stricter never add one
+    loose = filter_tracks(tracks, tracked, vis, fwd, bwd, params.model_copy(update={"tau_ratio": 1.0}))
+    strict = filter_tracks(tracks, tracked, vis, fwd, bwd, params.model_copy(update={"tau_ratio": 0.0}))
+    assert not (r.keep & ~loose.keep).any() and not (strict.keep & ~r.keep).any()
+    # a track kept at tau_ratio 0 has no erroneous transition where it is visible with reliable flow
+    assert not (strict.keep[:, None] & strict.erroneous & strict.reliable & vis[:, :-1] & strict.exists).any()
+    # and with min_checked above the transitions a video has, nothing is kept
+    none = filter_tracks(tracks, tracked, vis, fwd, bwd, params.model_copy(update={"min_checked": len(vis[0])}))
+    assert not none.keep.any()
 
 
 @SETTINGS

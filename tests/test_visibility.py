@@ -31,11 +31,12 @@ class TestHandMade:
         assert not visible(tri, TRI, backend=backend).any()
 
     def test_eps_hit(self, backend):
-        # the blocker sits 5 mm in front of the target vertex on the same ray
+        # a blocker plane crosses the ray to vertex 0 exactly 5 mm before the vertex: the ray
+        # (0.1, 0.1, 3.0) * s, |.| = 3.00333 m, reaches the plane z = 3.0 * (1 - 0.005 / 3.00333) at
+        # s = 1 - 0.005 / 3.00333, i.e. 5.0 mm short of the vertex
         target = np.array([[0.1, 0.1, 3.0], [0.2, 0.1, 3.0], [0.1, 0.2, 3.0]])
-        occluder = target * (1 - 0.005 / np.linalg.norm(target[0]))
-        occluder = occluder + (occluder[0] - occluder.mean(0)) * 0  # keep ray 0 through vertex 0
-        big = np.array([occluder[0] + [-0.05, -0.05, 0], occluder[0] + [0.1, -0.05, 0], occluder[0] + [-0.05, 0.1, 0]])
+        hit = target[0] * (1 - 0.005 / np.sqrt(0.1 ** 2 + 0.1 ** 2 + 3.0 ** 2))
+        big = hit + np.array([[-0.05, -0.05, 0.0], [0.1, -0.05, 0.0], [-0.05, 0.1, 0.0]])  # contains ``hit``
         verts = np.stack([target, big])
         assert not visible(verts, TRI, eps_hit=1e-4, backend=backend)[0, 0]
         assert visible(verts, TRI, eps_hit=1e-2, backend=backend)[0, 0]
