@@ -98,7 +98,8 @@ def compute_flows(frames, config: FlowConfig | None = None, quantised: bool = Fa
     return fwd, bwd
 
 
-#: Flow is stored at this resolution (pixels): far below DIS's own error (~0.2-0.4 px EPE).
+#: Flow is stored at this resolution (pixels): far below DIS's own error (median end-point error at body
+#: vertices of rendered scenes 0.66 px with the medium preset, 1.45 px with fast: ``bench/flow.py``).
 FLOW_STORAGE_STEP = 1.0 / 64.0
 
 

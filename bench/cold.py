@@ -1,5 +1,9 @@
-"""Cold end to end through the product path: the ``annotate`` flow on a real Prefect server
-(Prefect's test harness), a fresh Zarr cache, default backends, a 300-frame 640x360 clip.
+"""End to end through the product path on a fresh cache: the ``annotate`` flow on a real Prefect
+server (Prefect's test harness), a fresh Zarr cache, default backends, a 300-frame 640x360 clip.
+
+"Cold" here means a cold cache in a warm process: the clips are made first, so Python, torch,
+the body model and mediapipe are already loaded when the timed runs start (a fresh process adds
+their start-up, ~5-10 s here, once per worker).
 
 Inputs: the real Sports2D clip looped (ping-pong) to length (2 people, re-entering), and a
 rendered 3-person scene in the detector-friendly "person" style. Prints wall time (without the
@@ -63,7 +67,7 @@ def main():
                 runs.append((time.perf_counter() - start, summary["videos"][0]))
             wall, video = sorted(runs, key=lambda x: x[0])[len(runs) // 2]
             shares = {s: round(v / wall, 3) for s, v in video["seconds"].items()}
-            print(f"{label:28s} {args.frames} frames: cold {wall:6.1f} s (target <= 60)  tracks kept "
+            print(f"{label:28s} {args.frames} frames: fresh cache (warm process) {wall:6.1f} s (target <= 60)  tracks kept "
                   f"{video['tracks_kept']}  stage shares {shares}")
 
 

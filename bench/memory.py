@@ -70,9 +70,9 @@ def make_input(length: int, width: int, height: int) -> tuple[Path, Path]:
 def _config(meshes: Path):
     from anthrotap.annotate import AnnotateConfig
 
-    cfg = AnnotateConfig()
-    return cfg.model_copy(update={"mesh_recovery": cfg.mesh_recovery.model_copy(
-        update={"backend": "precomputed", "precomputed_path": meshes})})
+    # decode at the source size: max_side None (the default 640 would downscale 1280x720 to 640x360)
+    return AnnotateConfig(decode={"max_side": None},
+                          mesh_recovery={"backend": "precomputed", "precomputed_path": str(meshes)})
 
 
 def run_stages(video: Path, meshes: Path) -> dict:
@@ -104,12 +104,12 @@ def run_stages(video: Path, meshes: Path) -> dict:
     mt = stage("metrics", metrics, d, m, p, f, cfg)
     stage("export", export, source, out_root, d, m, p, f, mt, cfg)
     cache = StageCache(root)
-    T = int(cache.open("decode", d.key).group["frames"].shape[0])
+    T, Hd, Wd = (int(v) for v in cache.open("decode", d.key).group["frames"].shape[:3])
     for name, ref in refs.items():
         path = cache.path(name, ref.key)
         stages[name]["cache_bytes_per_frame"] = round(sum(x.stat().st_size for x in path.rglob("*") if x.is_file()) / T)
-    return {"frames": T, "end_to_end_s": round(time.perf_counter() - start, 1), "peak_rss_mb": round(peak_rss_mb()),
-            "stages": stages}
+    return {"frames": T, "decoded_size": f"{Wd}x{Hd}", "end_to_end_s": round(time.perf_counter() - start, 1),
+            "peak_rss_mb": round(peak_rss_mb()), "stages": stages}
 
 
 def run_in_memory(video: Path, meshes: Path) -> dict:
@@ -158,7 +158,8 @@ def main():
     for length in sorted(args.lengths):
         r = _child("stages", length, W, H)
         streamed.append(r)
-        print(f"cached stages  T={length:5d} {W}x{H} 3 people: {r['end_to_end_s']:7.1f} s  peak RSS {r['peak_rss_mb']:6d} MB")
+        print(f"cached stages  T={length:5d} rendered {W}x{H}, decoded {r['decoded_size']}, 3 people: "
+              f"{r['end_to_end_s']:7.1f} s  peak RSS {r['peak_rss_mb']:6d} MB")
         for name, s in r["stages"].items():
             print(f"    {name:14s} {s['seconds']:8.2f} s  RSS after {s['peak_rss_mb']:6d} MB  "
                   f"cache {s['cache_bytes_per_frame']:9d} B/frame")
