@@ -42,7 +42,8 @@ class DemoConfig(BaseModel):
     visibility: VisibilityConfig = VisibilityConfig()
     flow: FlowConfig = FlowConfig()
     filtering: FilterParams = FilterParams()
-    export: ExportConfig = Field(default_factory=lambda: ExportConfig(tapvid_pickle=True))
+    # a short scene scored against its ground truth, not training data: labels at any length
+    export: ExportConfig = Field(default_factory=lambda: ExportConfig(tapvid_pickle=True, min_training_frames=0))
 
 
 def run_synthetic_demo(out_dir, config: DemoConfig | None = None, name: str = "synthetic_demo") -> dict:

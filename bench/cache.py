@@ -66,7 +66,8 @@ def main():
 
     work = Path(tempfile.mkdtemp(prefix="anthrotap-bench-cache-"))
     video = ROOT / "data" / "samples" / "sports2d_demo.mp4"
-    config = AnnotateConfig(decode=DecodeConfig(max_side=640, max_frames=args.frames))
+    # every output written (also for clips shorter than the loader's 95 frames): the export is measured whole
+    config = AnnotateConfig(decode=DecodeConfig(max_side=640, max_frames=args.frames), export={"min_training_frames": 0})
     params = AnnotateParameters(inputs=[str(video)], output_root=str(work / "out"), cache_root=str(work / "cache"),
                                 config=config)
     figures: dict = {}
@@ -84,7 +85,9 @@ def main():
                 warm = annotate(params)
                 cached.append(time.perf_counter() - t0)
                 assert all(warm["videos"][0]["cache_hit"].values())
-                retuned = params.model_copy(update={"config": config.model_copy(
+                # into its own folder: re-running A into a folder that B wrote would (correctly) rewrite
+                # A's files on the next A run, and this measures a cached run, not that
+                retuned = params.model_copy(update={"output_root": str(work / f"out_b{i}"), "config": config.model_copy(
                     update={"filtering": FilterParams(tau_dist=1.5 + 0.25 * i)})})
                 t0 = time.perf_counter()
                 again = annotate(retuned)

@@ -73,7 +73,8 @@ def test_every_bad_input_fails_clearly_and_the_batch_goes_on(server, corpus, tmp
     from flows.annotate import AnnotateParameters, annotate
 
     params = AnnotateParameters(inputs=[str(p) for p, _ in corpus.values()], output_root=str(tmp_path / "out"),
-                                cache_root=str(tmp_path / "cache"))
+                                cache_root=str(tmp_path / "cache"),
+                                config={"export": {"min_training_frames": 0}})  # short clips: labels all the same
     summary = annotate(params)
     done = {v["name"]: v for v in summary["videos"]}
     failed = {f["name"]: f["error"] for f in summary["failed"]}

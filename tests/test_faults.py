@@ -94,11 +94,20 @@ def test_two_runs_at_once_on_the_same_videos_and_cache(server, clip, tmp_path):
 
 
 @pytest.fixture
-def small_fs(tmp_path):
-    """A 3.8 MB tmpfs (root only): room for the clip's decoded frames (~3.2 MB), not for every stage."""
+def small_fs(tmp_path, clip):
+    """A tmpfs (root only) with room for the clip's decoded frames (measured first) plus 600 kB,
+    not for every stage."""
+    from anthrotap.annotate import AnnotateConfig
+    from anthrotap.sources import VideoSource
+    from tasks.stages import decode
+
+    probe = tmp_path / "probe"
+    ref = decode.fn(str(probe), VideoSource(name="clip", path=str(clip)), AnnotateConfig())
+    decoded = sum(f.stat().st_size for f in StageCache(probe).path("decode", ref.key).rglob("*") if f.is_file())
     mount = tmp_path / "tmpfs"
     mount.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3800k", "tmpfs", str(mount)], capture_output=True)
+    size_kb = decoded // 1024 + 600
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(mount)], capture_output=True)
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
     yield mount

@@ -43,7 +43,10 @@ def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
     cold = annotate(params)
     assert cold["failed"] == [] and not any(_hits(cold).values())
     labels = load_training_npy(cold["videos"][0]["outputs"]["labels"])
-    assert labels["tracks"].shape[0] == 24 and np.isfinite(labels["tracks"]).all()
+    assert labels["tracks"].shape[0] == 100 and np.isfinite(labels["tracks"]).all()
+    from test_outputs import assert_labels_match_entries
+
+    assert_labels_match_entries(cold["videos"][0], params.cache_root, params.config)
     warm = annotate(params)
     assert all(_hits(warm).values())
     assert warm["videos"][0]["tracks_kept"] == cold["videos"][0]["tracks_kept"]
