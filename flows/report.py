@@ -119,11 +119,13 @@ def summary_figure_png(summary: dict) -> bytes:
     hist = summary["people_per_frame_histogram"]
     ax[0, 0].bar(range(len(hist)), hist, color="#4c72b0")
     ax[0, 0].set(title="people per frame", xlabel="people with a mesh", ylabel="frames")
+    ax[0, 0].set_xticks(range(len(hist)))
     lengths = summary["track_length_histogram"]
     if lengths["counts"]:
         edges = lengths["bins"]
         labels = [f"{a}-{b - 1}" if b < 1 << 29 else f">={a}" for a, b in zip(edges[:-1], edges[1:])]
         ax[0, 1].bar(labels, lengths["counts"], color="#55a868")
+        ax[0, 1].tick_params(axis="x", labelrotation=30, labelsize=8)
     ax[0, 1].set(title="exported tracks by labelled-visible frames", xlabel="frames", ylabel="tracks")
     names = [r["name"] for r in rows]
     x = np.arange(len(rows))
