@@ -83,13 +83,11 @@ def annotate(
         sources += discover_letsdance(letsdance, letsdance_fps)[0]
     if not sources:
         raise typer.BadParameter("give video files, frame folders or --letsdance ROOT")
-    from flows.annotate import AnnotateParameters, annotate_sources, effective
+    from flows.annotate import AnnotateParameters, annotate_sources, finish_run
 
-    params = effective(AnnotateParameters(output_root=str(out), cache_root=str(cache), config=cfg,
-                                          force=list(force or []), tapvid=tapvid))
+    params = AnnotateParameters(output_root=str(out), cache_root=str(cache), config=cfg, force=list(force or []),
+                                tapvid=tapvid)
     import time
-
-    from flows.report import dataset_summary, write_dataset_summary
 
     rows, failures, start = [], [], time.perf_counter()
     with typer.progressbar(sources, label="annotating", item_show_func=lambda s: s.name if s else "") as bar:
@@ -105,13 +103,8 @@ def annotate(
                 typer.echo(f"\n{v['name']}: {v['frames']} frames, {v['people']} people, {v['tracks_kept']}/{v['tracks']}"
                            f" tracks kept, {v['tracks_exported']} exported ({v['labelled_points']} labelled points), "
                            f"{hits}/{len(v['cache_hit'])} stages cached -> {where}")
-    total = dataset_summary(rows, failures, [], time.perf_counter() - start)
-    if params.config.export.tapvid_pickle and rows:
-        from .export import merge_tapvid_pickles
-
-        total["tapvid_dataset"] = str(merge_tapvid_pickles(out / "tapvid_dataset.pkl",
-                                                           [r["outputs"]["tapvid"] for r in rows]))
-    typer.echo(f"{len(rows)} videos done, {len(failures)} failed; summary {write_dataset_summary(out, total)}")
+    total = finish_run(rows, failures, [], time.perf_counter() - start, params)
+    typer.echo(f"{len(rows)} videos done, {len(failures)} failed; summary {total['summary_file']}")
     raise typer.Exit(1 if failures else 0)
 
 
@@ -220,7 +213,9 @@ def cache_gc(
     from tasks.plan import plan_keys
 
     cfg = AnnotateConfig(**(json.loads(config.read_text()) if config else {}))
-    sources = discover_inputs([str(p) for p in paths or []]) + (discover_letsdance(letsdance, letsdance_fps)[0] if letsdance else [])
+    sources = discover_inputs([str(p) for p in paths or []])
+    if letsdance:
+        sources += discover_letsdance(letsdance, letsdance_fps)[0]
     keep = {(stage, key) for s in sources for stage, key in plan_keys(s, cfg, out).items()}
     store = StageCache(cache)
     doomed = [(r["stage"], r["key"]) for r in store.entries() if (r["stage"], r["key"]) not in keep]

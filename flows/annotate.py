@@ -140,6 +140,21 @@ def effective(params: AnnotateParameters) -> AnnotateParameters:
     return params
 
 
+def finish_run(rows: list[dict], failures: list[dict], skipped: list[str], seconds: float,
+               params: AnnotateParameters) -> dict:
+    """The dataset summary of finished videos, written to the output root (``summary.json``,
+    ``summary.png``) with the dataset TAP-Vid pickle when asked; returns the summary."""
+    params = effective(params)
+    summary = dataset_summary(rows, failures, skipped, seconds)
+    if params.config.export.tapvid_pickle and rows:
+        from anthrotap.export import merge_tapvid_pickles
+
+        summary["tapvid_dataset"] = str(merge_tapvid_pickles(
+            Path(params.output_root) / "tapvid_dataset.pkl", [r["outputs"]["tapvid"] for r in rows]))
+    summary["summary_file"] = str(write_dataset_summary(Path(params.output_root), summary))
+    return summary
+
+
 def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParameters) -> dict:
     log = get_run_logger()
     params = effective(params)
@@ -170,13 +185,7 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
     for row in rows:
         if not row["trainable"]:
             log.warning("video %s is not trainable: %s", row["name"], row["not_trainable_reason"])
-    summary = dataset_summary(rows, failures, skipped, time.perf_counter() - start)
-    if params.config.export.tapvid_pickle and rows:
-        from anthrotap.export import merge_tapvid_pickles
-
-        summary["tapvid_dataset"] = str(merge_tapvid_pickles(
-            Path(params.output_root) / "tapvid_dataset.pkl", [r["outputs"]["tapvid"] for r in rows]))
-    summary["summary_file"] = str(write_dataset_summary(Path(params.output_root), summary))
+    summary = finish_run(rows, failures, skipped, time.perf_counter() - start, params)
     if rows:
         create_table_artifact(key="annotate-videos", table=[video_row(r) for r in rows],
                               description="one row per video: frames, people, tracks, kept share, complexity, "

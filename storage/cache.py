@@ -2,8 +2,8 @@
 
 Key: SHA-256 of the canonical JSON of (stage name, code fingerprint, stage config, input keys)
 (:mod:`storage.keys`; what goes in per stage is declared in ``tasks/plan.py``); the root input
-key is the content hash of the source video, so the same inputs give the same key on any machine. An entry is a Zarr group ``<root>/entries/<stage>/<key>.zarr`` holding
-arrays and JSON attributes.
+key is the content hash of the source video, so the same inputs give the same key on any machine.
+An entry is a Zarr group ``<root>/entries/<stage>/<key>.zarr`` holding arrays and JSON attributes.
 
 Commit protocol (a reader never sees a partial entry): write the group under
 ``<root>/staging/<stage>-<key>-<host>-<pid>-<uuid>.zarr``, compute a SHA-256 per stored file
@@ -28,6 +28,7 @@ The root is a local directory. Object stores (fsspec URLs) would replace the ren
 """
 
 import errno
+import functools
 import hashlib
 import json
 import os
@@ -99,28 +100,29 @@ def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
         return False
 
 
-def path_exists_soon(path: Path) -> bool:
-    """True if ``path`` exists, also when a replacement (move-aside, then rename in) is between its
-    two renames right now: looks again once after the other writer's next step."""
-    if path.is_dir():
-        return True
-    time.sleep(0)  # yield to a replacing thread; another process finishes its two renames in microseconds
-    return path.is_dir()
+@functools.lru_cache(maxsize=1)
+def _renameat2():
+    """libc's ``renameat2`` (None where the C library has none)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    return fn
 
 
 def _exchange(a: Path, b: Path) -> bool:
     """Swap two paths atomically (Linux ``renameat2`` with ``RENAME_EXCHANGE``); False where the
     system or file system cannot."""
     import ctypes
-    import ctypes.util
 
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        renameat2 = libc.renameat2
-    except (OSError, AttributeError):
+    renameat2 = _renameat2()
+    if renameat2 is None:
         return False
     AT_FDCWD, RENAME_EXCHANGE = -100, 2
-    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
     if renameat2(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
         return True
     err = ctypes.get_errno()
@@ -334,13 +336,9 @@ class StageCache:
         modification time are unchanged are trusted unless ``full`` (``anthrotap cache verify``).
         """
         for attempt in range(_OPEN_ATTEMPTS):
-            path = self.path(stage, key)
-            if not path.is_dir():
-                path = self._aside(stage, key)  # being replaced right now (no atomic exchange here)
-                if path is None:
-                    if attempt == 0 and not path_exists_soon(self.path(stage, key)):
-                        raise KeyError(f"{stage}/{key}")
-                    continue
+            path = self._locate(stage, key)
+            if path is None:
+                raise KeyError(f"{stage}/{key}")
             try:
                 group = zarr.open_group(str(path), mode="r")
                 marker = group.attrs.get(_MARKER)
@@ -349,8 +347,6 @@ class StageCache:
                 if attempt + 1 < _OPEN_ATTEMPTS:
                     continue  # e.g. moved by a replacement between the look-up and the open: look again
                 raise CorruptEntry(f"{path}: unreadable ({exc})") from exc
-        else:
-            raise KeyError(f"{stage}/{key}")
         if not marker:
             raise CorruptEntry(f"{path}: no completion marker")
         entry = CacheEntry(stage, key, path, group)
@@ -372,9 +368,18 @@ class StageCache:
         if marker.get("attrs_checksum") != hashlib.sha256(canonical_json(entry.attrs).encode()).hexdigest():
             raise CorruptEntry(f"{entry.path}: attributes changed after commit")
 
-    def _aside(self, stage: str, key: str) -> Path | None:
-        found = sorted(self.path(stage, key).parent.glob(f".{key}{_ASIDE}*.zarr"))
-        return found[0] if found else None
+    def _locate(self, stage: str, key: str) -> Path | None:
+        """The entry's directory: its place, or while a replacement without an atomic exchange is
+        between its two renames, the moved-aside old entry; None if there is no entry."""
+        final = self.path(stage, key)
+        for _ in range(2):  # the second look comes after the replacing writer's next rename
+            if final.is_dir():
+                return final
+            aside = sorted(final.parent.glob(f".{key}{_ASIDE}*.zarr"))
+            if aside:
+                return aside[0]
+            time.sleep(0)
+        return None
 
     def verify(self, stage: str, key: str, full: bool = True) -> bool:
         try:

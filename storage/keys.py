@@ -26,8 +26,7 @@ import re
 import sys
 from pathlib import Path, PurePath
 
-__all__ = ["canonical_json", "stage_key", "code_fingerprint", "file_digest", "library_versions", "CodeFingerprint",
-           "NOT_NUMERIC"]
+__all__ = ["canonical_json", "stage_key", "code_fingerprint", "file_digest", "library_versions", "NOT_NUMERIC"]
 
 #: Distributions imported by stage code (or required by those) that cannot change a number it
 #: computes (validation, typing, command line, orchestration, downloads, file formats read
@@ -145,37 +144,34 @@ def _with_parents(name: str) -> list[str]:
     return [".".join(parts[:i]) for i in range(1, len(parts) + 1)]
 
 
-class CodeFingerprint(dict):
-    """``{"digest": hex, "modules": [...], "libraries": {dist: version}}`` of one function."""
-
-
-def code_fingerprint(module: str, function: str, packages: tuple[str, ...]) -> CodeFingerprint:
+def code_fingerprint(module: str, function: str, packages: tuple[str, ...]) -> dict:
     """Fingerprint of ``module.function``: its source and the module-level helpers it uses, the
     modules of ``packages`` that these import (transitively, with their parent packages), and the
-    versions of the third-party distributions they import.
+    versions of the third-party distributions they import:
+    ``{"digest": hex, "modules": [names], "libraries": {distribution: version}}``.
 
     Only the function body counts (not its decorators or annotations), so a type named in a
     signature does not pull its module in.
     """
-    return _fingerprint(module, function, tuple(packages))
+    return dict(_fingerprint(module, function, tuple(packages)))
 
 
 @functools.lru_cache(maxsize=None)
-def _fingerprint(module: str, function: str, packages: tuple[str, ...]) -> CodeFingerprint:
+def _fingerprint(module: str, function: str, packages: tuple[str, ...]) -> dict:
     path = _module_file(module)
     if path is None:
         raise ImportError(f"code_fingerprint: no Python source for module {module!r}")
     tree = _parsed(path)
     top = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
-    imported: dict[str, str] = {}  # local name -> module it comes from (or module.attr)
+    imported: dict[str, set[str]] = {}  # local name -> modules (or module.attr) it stands for
     for node in tree.body:
-        if isinstance(node, ast.Import):
+        if isinstance(node, ast.Import):  # ``import a.b`` binds ``a`` and loads ``a.b``
             for a in node.names:
-                imported[(a.asname or a.name).split(".")[0]] = a.name if a.asname else a.name.split(".")[0]
+                imported.setdefault(a.asname or a.name.split(".")[0], set()).add(a.name)
         elif isinstance(node, ast.ImportFrom):
             base = _resolve(module, node)[0]
             for a in node.names:
-                imported[a.asname or a.name] = f"{base}.{a.name}"
+                imported.setdefault(a.asname or a.name, set()).add(f"{base}.{a.name}")
     if function not in top:
         raise KeyError(f"code_fingerprint: {module} has no top-level {function!r}")
     # the function and the module-level helpers it reaches
@@ -194,7 +190,7 @@ def _fingerprint(module: str, function: str, packages: tuple[str, ...]) -> CodeF
                     if n.id in top and n.id not in seen:
                         todo.append(n.id)
                     elif n.id in imported:
-                        roots.add(imported[n.id])
+                        roots.update(imported[n.id])
                 elif isinstance(n, (ast.Import, ast.ImportFrom)):
                     roots.update(_resolve(module, n))
     # modules of the project's packages, transitively; third-party top-level names on the way
@@ -215,8 +211,8 @@ def _fingerprint(module: str, function: str, packages: tuple[str, ...]) -> CodeF
             mods[candidate] = hashlib.sha256(_normalised(_parsed(file)).encode()).hexdigest()
             todo.extend(_imports(candidate, _parsed(file)))
     digest = hashlib.sha256(json.dumps({"function": sorted(parts), "modules": sorted(mods.items())}).encode())
-    return CodeFingerprint(digest=digest.hexdigest(), modules=sorted(mods),
-                           libraries=library_versions(third_party, exclude_providers=packages))
+    return {"digest": digest.hexdigest(), "modules": sorted(mods),
+            "libraries": library_versions(third_party, exclude_providers=packages)}
 
 
 # ---------------------------------------------------------------- library versions

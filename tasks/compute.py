@@ -8,7 +8,6 @@ it returns ``(arrays, attrs)``, or writes into ``out`` (an :class:`storage.Entry
 stages that stream (decode, flow).
 """
 
-import hashlib
 import json
 import os
 import uuid
@@ -24,10 +23,12 @@ from anthrotap.metrics import trajectory_complexity_per_track, trajectory_divers
 from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
 from anthrotap.video import stream_frames
 
+from storage.keys import file_digest
+
 from .runner import open_input
 
 __all__ = ["decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export",
-           "file_sha256", "OUTPUT_FILE_KEYS"]
+           "OUTPUT_FILE_KEYS"]
 
 #: Keys of an export's ``outputs`` that name files (each is checked against its checksum on a hit).
 OUTPUT_FILE_KEYS = ("video", "labels", "overlay", "tapvid", "mesh_overlay")
@@ -141,14 +142,6 @@ def metrics(cache, refs, config):
 # ---------------------------------------------------------------- export and its files
 
 
-def file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(1 << 22):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _sidecar(path) -> Path:
     return Path(str(path) + ".key")
 
@@ -162,13 +155,13 @@ def _written_from(path, key: str) -> bool:
     except (OSError, ValueError):
         return False
     return path.is_file() and isinstance(side, dict) and side.get("from") == key and \
-        side.get("sha256") == file_sha256(path)
+        side.get("sha256") == file_digest(path)
 
 
 def _mark_written(path, key: str) -> None:
     side = _sidecar(path)
     tmp = side.with_name(f"{side.name}.part-{os.getpid()}-{uuid.uuid4().hex[:8]}")  # unique per writer
-    tmp.write_text(json.dumps({"from": key, "sha256": file_sha256(path)}))
+    tmp.write_text(json.dumps({"from": key, "sha256": file_digest(path)}))
     tmp.replace(side)
 
 
@@ -195,5 +188,5 @@ def export(cache, refs, config, source, output_root):
             write_mesh_overlay_video(mesh_video, frames, m.overlay_points(), m.tracked, fps)
             _mark_written(mesh_video, meshes.key + decoded.key)
         outputs["mesh_overlay"] = str(mesh_video)
-    files = {k: file_sha256(outputs[k]) for k in OUTPUT_FILE_KEYS if k in outputs}
+    files = {k: file_digest(outputs[k]) for k in OUTPUT_FILE_KEYS if k in outputs}
     return {}, {"outputs": outputs, "name": name, "files": files}

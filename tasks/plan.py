@@ -162,7 +162,7 @@ def model_files(stage: str, config: AnnotateConfig) -> dict[str, str]:
 @functools.lru_cache(maxsize=None)
 def _code(stage: str) -> dict:
     module, function = STAGE_CODE[stage].split(":")
-    return dict(code_fingerprint(module, function, ("anthrotap",)))
+    return code_fingerprint(module, function, ("anthrotap",))
 
 
 def stage_code(stage: str, config: AnnotateConfig) -> dict:

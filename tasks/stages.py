@@ -9,6 +9,7 @@ from prefect.cache_policies import NO_CACHE
 
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.sources import VideoSource
+from storage.keys import file_digest
 
 from . import compute as stage_fn
 from .plan import stage_key_for
@@ -79,7 +80,7 @@ def stale_outputs(cache_root, ref: StageRef) -> list[str]:
     bad = []
     for kind, digest in attrs.get("files", {}).items():
         path = Path(attrs["outputs"][kind])
-        if not path.is_file() or stage_fn.file_sha256(path) != digest:
+        if not path.is_file() or file_digest(path) != digest:
             bad.append(str(path))
     return bad
 

@@ -218,8 +218,10 @@ def test_code_fingerprint_follows_imports_and_ignores_docs(tmp_path, monkeypatch
         "mid.py": "from .deep import f\n\ndef g(x):\n    return f(x) * 2\n",
         "lazy.py": "def h():\n    from fpkg.deep import f\n    return f\n",
         "other.py": "def unrelated():\n    return 0\n",
+        "dotted.py": "def k():\n    return 3\n",
         "stage.py": '''
             import numpy as np
+            import fpkg.dotted
             from fpkg.mid import g
             from fpkg.other import unrelated
             from fpkg import lazy
@@ -228,7 +230,7 @@ def test_code_fingerprint_follows_imports_and_ignores_docs(tmp_path, monkeypatch
                 return g(x)
 
             def compute(x: "unrelated"):
-                return np.asarray(_helper(x)) + lazy.h()(0)
+                return np.asarray(_helper(x)) + lazy.h()(0) + fpkg.dotted.k()
             ''',
     })
 
@@ -241,7 +243,8 @@ def test_code_fingerprint_follows_imports_and_ignores_docs(tmp_path, monkeypatch
         return code_fingerprint("fpkg.stage", "compute", ("fpkg",))
 
     ref = fp()
-    assert {"fpkg.mid", "fpkg.deep", "fpkg.lazy"} <= set(ref["modules"]) and "fpkg.other" not in ref["modules"]
+    assert {"fpkg.mid", "fpkg.deep", "fpkg.lazy", "fpkg.dotted"} <= set(ref["modules"])
+    assert "fpkg.other" not in ref["modules"]
     assert "numpy" in ref["libraries"]
     deep = tmp_path / "fpkg" / "deep.py"
     deep.write_text('"""Docs."""\n\n# a comment\ndef f(x):\n    """More docs."""\n    return x + 1  # same code\n')
@@ -254,6 +257,10 @@ def test_code_fingerprint_follows_imports_and_ignores_docs(tmp_path, monkeypatch
     stage = tmp_path / "fpkg" / "stage.py"
     stage.write_text(stage.read_text().replace("return g(x)", "return g(x) + 0"))
     assert fp()["digest"] != ref["digest"]  # a helper of the stage function
+    stage.write_text(stage.read_text().replace("return g(x) + 0", "return g(x)"))
+    assert fp()["digest"] == ref["digest"]
+    (tmp_path / "fpkg" / "dotted.py").write_text("def k():\n    return 4\n")
+    assert fp()["digest"] != ref["digest"]  # reached through ``import fpkg.dotted``
 
 
 def test_stage_code_covers_the_modules_each_stage_calls():
