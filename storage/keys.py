@@ -24,6 +24,7 @@ import importlib.util
 import json
 import re
 import sys
+import threading
 from pathlib import Path, PurePath
 
 __all__ = ["canonical_json", "stage_key", "code_fingerprint", "file_digest", "library_versions", "NOT_NUMERIC"]
@@ -153,7 +154,15 @@ def code_fingerprint(module: str, function: str, packages: tuple[str, ...]) -> d
     Only the function body counts (not its decorators or annotations), so a type named in a
     signature does not pull its module in.
     """
-    return dict(_fingerprint(module, function, tuple(packages)))
+    with _AST_LOCK:
+        return dict(_fingerprint(module, function, tuple(packages)))
+
+
+#: CPython 3.11's ast module keeps a recursion counter in interpreter-wide state; two threads
+#: converting syntax trees at once can trip "AST constructor recursion depth mismatch" (seen
+#: when flow and mesh recovery computed their keys side by side). Fingerprints are computed
+#: once per process, so they are simply computed one at a time.
+_AST_LOCK = threading.RLock()
 
 
 @functools.lru_cache(maxsize=None)

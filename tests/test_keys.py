@@ -288,3 +288,34 @@ def test_canonical_json_serialises_nested_models_by_their_fields():
         canonical_json({"x": object()})
     with pytest.raises(TypeError):
         canonical_json({"x": np.zeros(3)})
+
+
+def test_fingerprints_computed_from_many_threads_equal_the_sequential_ones():
+    """Stage keys are computed in task threads side by side (flow beside mesh recovery)."""
+    import threading
+
+    from storage import keys
+
+    stages = list(plan.STAGE_CODE)
+    sequential = {s: code_fingerprint(*plan.STAGE_CODE[s].split(":"), ("anthrotap",))["digest"] for s in stages}
+    keys._fingerprint.cache_clear()
+    keys._parsed.cache_clear()
+    got, errors = {}, []
+
+    def run(stage):
+        try:
+            got[stage] = code_fingerprint(*plan.STAGE_CODE[stage].split(":"), ("anthrotap",))["digest"]
+        except Exception as exc:
+            errors.append(repr(exc))
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)
+    try:
+        threads = [threading.Thread(target=run, args=(s,)) for s in stages]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert errors == [] and got == sequential
