@@ -18,7 +18,7 @@ from .body import load_body_model
 from .export import ExportConfig, _staged, export_video_labels, safe_name, write_mesh_overlay_video
 from .filtering import FilterParams
 from .flow import FlowConfig
-from .mesh_recovery import MeshRecoveryConfig, recover_meshes
+from .mesh import MeshRecoveryConfig, recover_meshes
 from .metrics import trajectory_complexity, trajectory_diversity
 from .pipeline import TrackConfig, VisibilityConfig, annotate_meshes, sample_track_vertices
 from .video import DecodeConfig, read_frames

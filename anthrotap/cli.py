@@ -18,7 +18,7 @@ def main(verbose: bool = typer.Option(False, "--verbose", "-v", help="log every 
 def prepare() -> None:
     """Build the Anny body model cache (first run: minutes, then pruned) and the BlazePose bundle."""
     from .body import prepare_cache
-    from .pose_bundle import ensure_pose_bundle
+    from .mesh.pose_bundle import ensure_pose_bundle
 
     typer.echo(f"body model ready (cache {prepare_cache()})")
     typer.echo(f"pose landmarker bundle ready ({ensure_pose_bundle()})")
@@ -131,7 +131,7 @@ def convert_hmr(
     """Convert HMR results to the anthrotap-hmr-v1 .npz schema."""
     import numpy as np
 
-    from .hmr_import import convert_phalp, convert_tokenhmr, read_pickle, save_hmr_npz
+    from .mesh.hmr_import import convert_phalp, convert_tokenhmr, read_pickle, save_hmr_npz
 
     if source.suffix == ".npz":
         with np.load(source, allow_pickle=False) as z:

@@ -21,7 +21,7 @@ from .export import ExportConfig, export_video_labels
 from .filtering import FilterParams
 from .flow import FlowConfig, compute_flows
 from .pipeline import TrackConfig, VisibilityConfig, annotate_meshes, sample_track_vertices
-from .mesh_recovery import MeshRecoveryConfig, recover_meshes
+from .mesh import MeshRecoveryConfig, recover_meshes
 from .synth import OracleConfig, SceneConfig, generate_scene, render_scene
 from .synth.evaluate import align_people, ground_truth_tracks, label_quality
 

@@ -18,7 +18,7 @@ from .body import farthest_point_sampling
 from .camera import Intrinsics, in_image, project
 from .filtering import FilterParams, FilterResult, filter_tracks, training_visibility
 from .flow import FlowConfig, compute_flows
-from .posed_vertices import vertex_windows
+from .mesh.posed_vertices import vertex_windows
 from .embree_occlusion import OcclusionScene
 from .visibility import DEFAULT_EPS_HIT, NEAR_Z, visible
 
@@ -82,7 +82,7 @@ def project_tracks(people_vertices, tracked, vertex_ids, intrinsics: Intrinsics)
     Parameters
     ----------
     people_vertices : (P, T, V, 3) float, camera frame (an array or a lazily posed
-        :class:`~anthrotap.posed_vertices.PosedVertices`)
+        :class:`~anthrotap.mesh.posed_vertices.PosedVertices`)
     tracked : (P, T) bool
     vertex_ids : (Q,) int
     intrinsics : Intrinsics

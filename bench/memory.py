@@ -36,7 +36,7 @@ def make_input(length: int, width: int, height: int) -> tuple[Path, Path]:
     import cv2
 
     from anthrotap.body import load_body_model
-    from anthrotap.hmr_import import HMR_FORMAT, save_hmr_npz
+    from anthrotap.mesh.hmr_import import HMR_FORMAT, save_hmr_npz
     from anthrotap.synth import SceneConfig, generate_scene
     from anthrotap.synth.render import SceneRenderer
 

@@ -19,18 +19,18 @@ import numpy as np
 
 from anthrotap.annotate import AnnotateConfig, annotate_video
 from anthrotap.body import load_body_model
-from anthrotap.body_keypoints import KeypointModel
+from anthrotap.mesh.keypoints import KeypointModel
 from anthrotap.camera import project
-from anthrotap.detection import detect_people
-from anthrotap.fitting import fit_people
+from anthrotap.mesh.detect import detect_people
+from anthrotap.mesh.fit import fit_people
 from anthrotap.flow import compute_flows
-from anthrotap.landmarks import BLAZEPOSE_TO_FIT
-from anthrotap.mesh_recovery import meshes_from_fit
+from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT
+from anthrotap.mesh import meshes_from_fit
 from anthrotap.pipeline import TrackConfig, annotate_meshes, sample_track_vertices
-from anthrotap.recall import recover_missed
+from anthrotap.mesh.recall import recover_missed
 from anthrotap.synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene
 from anthrotap.synth.evaluate import align_people, ground_truth_tracks, label_quality
-from anthrotap.tracking import track_people
+from anthrotap.mesh.track import track_people
 from anthrotap.video import DecodeConfig
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -105,9 +105,9 @@ def real_clip(out: Path):
 def speed(body, repeats: int):
     """Medians over repeats: detection frames/s on the real clip at 640x360 (with and without tile
     search) and fitting person-frames/s on exact keypoints of a 2-person, 120-frame scene."""
-    from anthrotap.detection import DetectionConfig
-    from anthrotap.fitting import FitConfig
-    from anthrotap.landmarks import FIT_NAMES
+    from anthrotap.mesh.detect import DetectionConfig
+    from anthrotap.mesh.fit import FitConfig
+    from anthrotap.mesh.landmarks import FIT_NAMES
     from anthrotap.video import read_frames
 
     frames, fps = read_frames(ROOT / "data" / "samples" / "sports2d_demo.mp4", DecodeConfig(max_side=640, max_frames=120))

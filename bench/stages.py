@@ -39,7 +39,7 @@ def run_one(kind: str, length: int, people: int = 3) -> dict:
     from anthrotap.body import load_body_model
     from anthrotap.filtering import filter_tracks, training_visibility
     from anthrotap.flow import compute_flows
-    from anthrotap.mesh_recovery import mesh_arrays, recover_meshes
+    from anthrotap.mesh import mesh_arrays, recover_meshes
     from anthrotap.metrics import trajectory_complexity, trajectory_diversity
     from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
     from anthrotap.synth import SceneConfig, generate_scene, render_scene

@@ -18,7 +18,7 @@ import numpy as np
 from anthrotap.export import (export_video_labels, output_stem, select_trainable_tracks, write_mesh_overlay_video)
 from anthrotap.filtering import filter_tracks, training_visibility
 from anthrotap.flow import FLOW_STORAGE_STEP, iter_flows
-from anthrotap.mesh_recovery import mesh_arrays, meshes_from_arrays, recover_meshes
+from anthrotap.mesh import mesh_arrays, meshes_from_arrays, recover_meshes
 from anthrotap.metrics import trajectory_complexity_per_track, trajectory_diversity
 from anthrotap.pipeline import project_tracks, sample_track_vertices, visibility_sequence
 from anthrotap.video import stream_frames

@@ -153,7 +153,7 @@ def model_files(stage: str, config: AnnotateConfig) -> dict[str, str]:
 
         files.update({f"anny/{p.name}": str(p) for p in anny_files()})
     if stage == "mesh_recovery" and config.mesh_recovery.backend == "fit":
-        from anthrotap.pose_bundle import default_bundle_path
+        from anthrotap.mesh.pose_bundle import default_bundle_path
 
         files["pose_bundle"] = str(default_bundle_path())
     return files

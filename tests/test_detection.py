@@ -5,10 +5,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from anthrotap.detection import CropDetector, DetectionConfig, detect_people, keypoint_boxes
-from anthrotap.landmarks import BLAZEPOSE_NAMES
-from anthrotap.pose_bundle import ensure_pose_bundle
-from anthrotap.tracking import box_iou
+from anthrotap.mesh.boxes import box_iou, keypoint_boxes
+from anthrotap.mesh.detect import CropDetector, DetectionConfig, detect_people
+from anthrotap.mesh.landmarks import BLAZEPOSE_NAMES
+from anthrotap.mesh.pose_bundle import ensure_pose_bundle
 from anthrotap.video import DecodeConfig, read_frames
 
 
@@ -70,8 +70,8 @@ def test_threads_do_not_change_detections_or_crop_reruns(clip, monkeypatch):
     """The tile search beside the VIDEO pass and the parallel gap crops give the same results as
     one thread."""
     from anthrotap._process import THREADS_ENV
-    from anthrotap.recall import recover_missed
-    from anthrotap.tracking import track_people
+    from anthrotap.mesh.recall import recover_missed
+    from anthrotap.mesh.track import track_people
 
     frames, fps = clip
     frames = frames[:40]

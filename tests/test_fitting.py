@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from anthrotap.body_keypoints import KeypointModel
+from anthrotap.mesh.keypoints import KeypointModel
 from anthrotap.camera import project
-from anthrotap.fitting import FitConfig, fit_people
-from anthrotap.landmarks import BLAZEPOSE_NAMES, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP, COCO_NAMES, FIT_NAMES
+from anthrotap.mesh.fit import FitConfig, fit_people
+from anthrotap.mesh.landmarks import BLAZEPOSE_NAMES, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP, COCO_NAMES, FIT_NAMES
 from anthrotap.synth import SceneConfig, generate_scene
 
 

@@ -7,9 +7,9 @@ import pytest
 
 from anthrotap.camera import project
 from anthrotap.errors import InputError
-from anthrotap.hmr_import import (HMR_FORMAT, convert_phalp, convert_tokenhmr, load_hmr_npz, read_pickle,
+from anthrotap.mesh.hmr_import import (HMR_FORMAT, convert_phalp, convert_tokenhmr, load_hmr_npz, read_pickle,
                                   rotmat_to_rotvec, save_hmr_npz)
-from anthrotap.mesh_recovery import MeshRecoveryConfig, meshes_from_hmr, recover_meshes
+from anthrotap.mesh import MeshRecoveryConfig, meshes_from_hmr, recover_meshes
 from anthrotap.synth import OracleConfig, SceneConfig, generate_scene
 
 SMPL_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
@@ -136,7 +136,7 @@ def test_phalp_results_through_smpl(smpl_file):
 
 
 def test_smpl_rest_pose_is_the_template_plus_translation(smpl_file):
-    from anthrotap.smpl_model import SmplModel
+    from anthrotap.mesh.smpl_model import SmplModel
 
     path, arrays = smpl_file
     model = SmplModel(path)
@@ -158,7 +158,7 @@ def _intrinsics(schema, W, H):
 def test_smpl_pose_blend_shapes_are_applied_in_the_rest_frame(smpl_file):
     """Against the SMPL formula by hand (not smplx): a vertex skinned to the root alone, with the
     root unrotated, moves by its pose blend shapes sum_k P[v, :, k] (R_j - I)_k only."""
-    from anthrotap.smpl_model import SmplModel
+    from anthrotap.mesh.smpl_model import SmplModel
 
     path, arrays = smpl_file
     model = SmplModel(path)

@@ -174,7 +174,7 @@ def test_content_keyed_files_count_by_content_not_path(source, tmp_path, files):
 
 
 def test_model_files_are_keyed_by_content(source, tmp_path, monkeypatch):
-    from anthrotap.pose_bundle import default_bundle_path
+    from anthrotap.mesh.pose_bundle import default_bundle_path
 
     ref = plan.plan_keys(source, AnnotateConfig(), tmp_path)
     bundle = tmp_path / "bundle.task"
@@ -266,11 +266,11 @@ def test_code_fingerprint_follows_imports_and_ignores_docs(tmp_path, monkeypatch
 def test_stage_code_covers_the_modules_each_stage_calls():
     mods = {s: set(plan._code(s)["modules"]) for s in plan.STAGE_INPUTS}
     assert {"anthrotap.video"} <= mods["decode"]
-    assert {"anthrotap.mesh_recovery", "anthrotap.fitting", "anthrotap.detection", "anthrotap.tracking"} \
+    assert {"anthrotap.mesh.recover", "anthrotap.mesh.fit", "anthrotap.mesh.detect", "anthrotap.mesh.track"} \
         <= mods["mesh_recovery"]
     assert {"anthrotap.pipeline", "anthrotap.camera", "anthrotap.body"} <= mods["projection"]
     assert {"anthrotap.embree_occlusion", "anthrotap.visibility"} <= mods["visibility"]
-    assert {"anthrotap.flow"} <= mods["flow"] and "anthrotap.fitting" not in mods["flow"]
+    assert {"anthrotap.flow"} <= mods["flow"] and "anthrotap.mesh.fit" not in mods["flow"]
     assert {"anthrotap.filtering", "anthrotap.sampling"} <= mods["filtering"]
     assert {"anthrotap.metrics"} <= mods["metrics"]
     assert {"anthrotap.export"} <= mods["export"]

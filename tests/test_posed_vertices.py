@@ -5,7 +5,7 @@ import numpy as np
 from anthrotap.body import PHENOTYPE_LABELS
 from anthrotap.camera import Intrinsics
 from anthrotap.pipeline import project_tracks, visibility_sequence
-from anthrotap.posed_vertices import PosedVertices, vertex_windows
+from anthrotap.mesh.posed_vertices import PosedVertices, vertex_windows
 
 
 def test_lazy_posing_matches_posing_all_at_once(body):

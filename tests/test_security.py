@@ -45,7 +45,7 @@ def test_no_unguarded_pickle_or_torch_load():
             func = before[before.rfind("\ndef "):]
             assert "trust" in func, f"{path}: pickle.load outside a trust-flag guarded function"
         assert "allow_pickle=True" not in text or path.name == "export.py", path  # only the training export writes
-    from anthrotap.hmr_import import read_pickle
+    from anthrotap.mesh.hmr_import import read_pickle
 
     with pytest.raises(Exception, match="trust"):
         read_pickle(ROOT / "pyproject.toml")

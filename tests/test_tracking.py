@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from anthrotap.detection import Detections, keypoint_boxes
-from anthrotap.tracking import TrackingConfig, box_iou, bridged_frames, track_people
+from anthrotap.mesh.boxes import box_iou, keypoint_boxes
+from anthrotap.mesh.detect import Detections
+from anthrotap.mesh.track import TrackingConfig, bridged_frames, track_people
 
 
 def _person(centre, height=100.0, n=33, seed=0):

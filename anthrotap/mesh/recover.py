@@ -17,18 +17,18 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_frames
-from .body import BodyModel, load_body_model
-from .camera import Intrinsics
-from .detection import DetectionConfig, Detections, detect_people
-from .errors import InputError
-from .fitting import BodyFit, FitConfig, fit_people
+from .._checks import as_frames
+from ..body import BodyModel, load_body_model
+from ..camera import Intrinsics
+from .detect import DetectionConfig, Detections, detect_people
+from ..errors import InputError
+from .fit import BodyFit, FitConfig, fit_people
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
 from .posed_vertices import PosedVertices, vertex_windows
 from .recall import RecallConfig, recover_missed
-from .synth.oracle import OracleConfig
-from .tracking import PersonTracks, TrackingConfig, track_people
+from ..synth.oracle import OracleConfig
+from .track import PersonTracks, TrackingConfig, track_people
 
 __all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr",
            "meshes_from_oracle", "mesh_arrays", "meshes_from_arrays"]
@@ -83,7 +83,7 @@ class MeshSequence:
 
     def overlay_points(self, n: int = 1500) -> np.ndarray:
         """(P, T, n, 2) pixel xy of n evenly picked vertices per person (for the mesh overlay)."""
-        from .camera import project
+        from ..camera import project
 
         P, T, V = self.vertices.shape[:3]
         pick = np.linspace(0, V - 1, min(n, V)).astype(np.int64)
@@ -162,7 +162,7 @@ def meshes_from_hmr(results: HmrResults, n_frames: int, frame_size_hw, smpl_mode
 
 def meshes_from_oracle(scene, body: BodyModel, oracle_config: OracleConfig | None = None) -> MeshSequence:
     """The oracle source of a synthetic scene as a :class:`MeshSequence`."""
-    from .synth.oracle import oracle_meshes
+    from ..synth.oracle import oracle_meshes
 
     oracle = oracle_meshes(scene, body, oracle_config)
     verts = np.where(oracle.tracked[:, :, None, None], oracle.vertices, np.nan).astype(np.float32)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import BodyModelError, InputError
+from ..errors import BodyModelError, InputError
 
 __all__ = ["SMPL_KEYS", "SmplModel", "load_smpl_model"]
 

@@ -2,7 +2,7 @@
 
 For every person track p: one phenotype (the paper's beta_p) for the whole track, and per frame
 a body pose, a global orientation and a translation in the camera frame, such that the model's
-regressed keypoints (:class:`~anthrotap.body_keypoints.KeypointModel`) agree with the detector.
+regressed keypoints (:class:`~anthrotap.mesh.keypoints.KeypointModel`) agree with the detector.
 
 Loss, per frame (residuals relative to the person's height in the image, so small and large
 people weigh alike):
@@ -28,10 +28,10 @@ import roma
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_array
-from .body import BodyModel, load_body_model
-from .body_keypoints import KeypointModel
-from .camera import Intrinsics
+from .._checks import as_array
+from ..body import BodyModel, load_body_model
+from .keypoints import KeypointModel
+from ..camera import Intrinsics
 from .landmarks import FIT_NAMES
 
 __all__ = ["FitConfig", "BodyFit", "fit_people", "POSE_STD"]
@@ -126,7 +126,7 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
 
     Parameters
     ----------
-    keypoints : (P, T, K, 2) float pixel xy of :data:`~anthrotap.landmarks.FIT_NAMES` (NaN unobserved)
+    keypoints : (P, T, K, 2) float pixel xy of :data:`~anthrotap.mesh.landmarks.FIT_NAMES` (NaN unobserved)
     confidence : (P, T, K) float in [0, 1]
     world : (P, T, K, 3) float metric hip-centred landmarks, camera axes (NaN where unknown)
     observed : (P, T) bool frames with a detection

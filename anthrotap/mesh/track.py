@@ -15,9 +15,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.optimize import linear_sum_assignment
 
-from .detection import Detections, keypoint_boxes
+from .boxes import box_iou, keypoint_boxes
+from .detect import Detections
 
-__all__ = ["TrackingConfig", "PersonTracks", "track_people", "box_iou", "bridged_frames", "predicted_boxes"]
+__all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "predicted_boxes"]
 
 _BIG = 1e6
 
@@ -53,18 +54,6 @@ class PersonTracks:
     def span(self) -> np.ndarray:
         """(P, T) bool: observed or bridged."""
         return self.observed | self.bridged
-
-
-def box_iou(a, b) -> np.ndarray:
-    """IoU of boxes a (..., 4) and b (..., 4) (x0, y0, x1, y1), broadcast; NaN boxes give 0."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = iw * ih
-    union = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1]) + (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1]) - inter
-    with np.errstate(all="ignore"):
-        iou = inter / union
-    return np.nan_to_num(iou, nan=0.0)
 
 
 def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight) -> np.ndarray:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["HMR_FORMAT", "HmrResults", "load_hmr_npz", "save_hmr_npz", "read_pickle", "convert_phalp",
            "convert_tokenhmr", "rotmat_to_rotvec"]

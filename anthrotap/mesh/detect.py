@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._checks import as_frames
-from ._process import worker_threads
+from .._checks import as_frames
+from .._process import worker_threads
+from .boxes import box_iou, keypoint_boxes
 from .pose_bundle import ensure_pose_bundle
 
-__all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "keypoint_boxes"]
+__all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector"]
 
 N_LANDMARKS = 33
 # mediapipe's result parsing calls a deprecated protobuf API on every frame
@@ -174,8 +175,6 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
 
 def _new_people(found, candidates) -> list:
     """Tile candidates overlapping no person found so far (IoU < 0.4), taken in order."""
-    from .tracking import box_iou  # tracking imports this module
-
     boxes = [keypoint_boxes(xy, c) for xy, c, _ in found]
     extra = []
     for xy, c, w in candidates:
@@ -184,27 +183,6 @@ def _new_people(found, candidates) -> list:
             boxes.append(box)
             extra.append((xy, c, w))
     return extra
-
-
-def keypoint_boxes(keypoints, confidence, min_confidence: float = 0.3) -> np.ndarray:
-    """Axis-aligned boxes of confident keypoints.
-
-    Parameters
-    ----------
-    keypoints : (..., K, 2) pixel xy
-    confidence : (..., K)
-
-    Returns
-    -------
-    boxes : (..., 4) float64 x0, y0, x1, y1 (NaN where no keypoint is confident)
-    """
-    kp = np.asarray(keypoints, np.float64)
-    ok = (np.asarray(confidence) >= min_confidence) & np.isfinite(kp).all(-1)
-    x = np.where(ok, kp[..., 0], np.nan)
-    y = np.where(ok, kp[..., 1], np.nan)
-    with warnings.catch_warnings():  # all-NaN rows give NaN boxes, which is what we want
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.stack([np.nanmin(x, -1), np.nanmin(y, -1), np.nanmax(x, -1), np.nanmax(y, -1)], -1)
 
 
 class CropDetector:

@@ -12,7 +12,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-from .errors import AnthroTAPError
+from ..errors import AnthroTAPError
 
 __all__ = ["default_bundle_path", "build_pose_bundle", "ensure_pose_bundle"]
 

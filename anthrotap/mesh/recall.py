@@ -13,9 +13,10 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._process import worker_threads
-from .detection import CropDetector, DetectionConfig, keypoint_boxes
-from .tracking import PersonTracks, box_iou, bridged_frames, predicted_boxes
+from .._process import worker_threads
+from .boxes import box_iou, keypoint_boxes
+from .detect import CropDetector, DetectionConfig
+from .track import PersonTracks, bridged_frames, predicted_boxes
 
 __all__ = ["RecallConfig", "recover_missed"]
 

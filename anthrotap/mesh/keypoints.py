@@ -10,7 +10,7 @@ regressor touches, and each pose needs only the bone transforms. The fitting loo
 import numpy as np
 import torch
 
-from .body import ANNY_TO_CAMERA, BodyModel, _rotvec_to_matrix
+from ..body import ANNY_TO_CAMERA, BodyModel, _rotvec_to_matrix
 from .landmarks import FIT_NAMES
 
 __all__ = ["KeypointModel"]
@@ -23,7 +23,7 @@ class KeypointModel:
     ----------
     body : the body model
     names : keypoint names of Anny's COCO regressor, in output order (default
-        :data:`anthrotap.landmarks.FIT_NAMES`)
+        :data:`anthrotap.mesh.landmarks.FIT_NAMES`)
     """
 
     def __init__(self, body: BodyModel, names=FIT_NAMES):
