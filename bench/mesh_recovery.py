@@ -1,13 +1,16 @@
 """Mesh-recovery benchmark: the default backend (BlazePose + tracking + Anny fitting) measured on
 rendered synthetic scenes against exact ground truth and on the real Sports2D clip.
 
-Synthetic ("person" render style, so that the detector fires): detector keypoint error, vertex
-reprojection error at the 256-px scale, frames with a mesh, and the label-quality figures of
-the whole pipeline next to those of the oracle mesh source on the same scene.
+Synthetic ("person" render style, so that the detector fires; at 30 and 10 fps; people who cross,
+are hidden, leave and return, or are small in a crowd; truth from the renderer's depth and
+face-id buffers): people meshed / in view, identity switches, tracks per person, mirrored fits,
+vertex reprojection error at the 256-px scale, and the label-quality figures after filtering
+(delta_avg, erroneous share, labelled points per person-frame) next to the oracle mesh source's.
 Real clip: people found per frame, share of frames with each person fitted, fit residual,
 overlay video. Speed: detection frames/s and fitting person-frames/s at 640x360, medians.
 
-    .venv/bin/python bench/mesh_recovery.py [--frames 60] [--json out.json] [--out outputs/bench_mesh]
+    .venv/bin/python bench/mesh_recovery.py [--part synthetic real speed] [--fps 30 10] [--scenes ...]
+        [--frames 60] [--json out.json] [--out outputs/bench_mesh]
 """
 
 import argparse
@@ -21,71 +24,74 @@ from anthrotap.annotate import AnnotateConfig, annotate_video
 from anthrotap.body import load_body_model
 from anthrotap.mesh.keypoints import KeypointModel
 from anthrotap.camera import project
+from anthrotap.flow import compute_flows
+from anthrotap.mesh import MeshRecoveryConfig, recover_meshes
 from anthrotap.mesh.detect import detect_people
 from anthrotap.mesh.fit import fit_people
-from anthrotap.flow import compute_flows
-from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT
-from anthrotap.mesh import meshes_from_fit
 from anthrotap.pipeline import TrackConfig, annotate_meshes, sample_track_vertices
-from anthrotap.mesh.recall import recover_missed
 from anthrotap.synth import OracleConfig, SceneConfig, generate_scene, oracle_meshes, render_scene
-from anthrotap.synth.evaluate import align_people, ground_truth_tracks, label_quality
-from anthrotap.mesh.track import track_people
+from anthrotap.synth.evaluate import align_people, ground_truth_tracks, identity_figures, label_quality
 from anthrotap.video import DecodeConfig
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENES = {"1p": dict(n_people=1, seed=2), "2p": dict(n_people=2, seed=7, depth_range_m=(4.0, 6.0)),
-          "2p occluder": dict(n_people=2, seed=8, n_occluders=1)}
+#: name -> scene settings (30 fps; each is also run at 10 fps, Let's Dance's rate in AnthroTAP's training code)
+SCENES = {"1p": dict(n_people=1, seed=2), "2p crossing": dict(n_people=2, seed=7, depth_range_m=(4.0, 6.0)),
+          "2p + occluder": dict(n_people=2, seed=8, n_occluders=1),
+          "2p leave+return": dict(n_people=2, seed=9, leave_and_return=True, depth_range_m=(4.0, 6.0)),
+          "crowd 6 small": dict(n_people=6, seed=5, depth_range_m=(9.0, 16.0))}
 
 
-def synthetic(body, name, scene_kw, frames, ids):
-    scene = generate_scene(SceneConfig(n_frames=frames, **scene_kw), body)
+def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig):
+    """One scene through the stage (``recover_meshes``) and the rest of the pipeline, judged by
+    the renderer (:mod:`anthrotap.synth.referee`)."""
+    scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **scene_kw), body)
     video = render_scene(scene, body.rest_vertices, style="person")
     t0 = time.perf_counter()
-    det = detect_people(video, scene.config.fps)
-    t_det = time.perf_counter() - t0
-    tracks = track_people(det)
-    tracks, _ = recover_missed(video, tracks)
-    sel = BLAZEPOSE_TO_FIT
-    t0 = time.perf_counter()
-    fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
-                     tracks.observed, tracks.span, scene.intrinsics, body)
-    t_fit = time.perf_counter() - t0
-    meshes = meshes_from_fit(tracks, fit, scene.intrinsics, body)
-    verts, tracked, matches = align_people(meshes.vertices, meshes.tracked, scene)
+    meshes = recover_meshes(video, fps, config, scene.intrinsics, body)
+    t_mesh = time.perf_counter() - t0
     km = KeypointModel(body)
+    ident = identity_figures(meshes.vertices, meshes.tracked, scene, km.from_vertices)
+    verts, tracked, matches = align_people(meshes.vertices, meshes.tracked, scene)
     scale = 256.0 / max(scene.config.width, scene.config.height)
-    kp_err, v_err = [], []
+    v_err = []
     for r, c in matches:
-        gt_kp, _ = project(km.from_vertices(scene.vertices[c]), scene.intrinsics)
-        obs = tracks.observed[r]
-        conf = tracks.confidence[r][:, sel] > 0.5
-        e = np.linalg.norm(tracks.keypoints[r][:, sel] - gt_kp, axis=-1)[obs & conf.any(1)]
-        kp_err.append(e[conf[obs & conf.any(1)]])
         ok = tracked[c]
         pv, _ = project(verts[c, ok], scene.intrinsics)
         pg, _ = project(scene.vertices[c, ok], scene.intrinsics)
         v_err.append(np.linalg.norm(pv - pg, axis=-1).ravel() * scale)
     flows = compute_flows(video)
     truth = ground_truth_tracks(scene, ids)
-    fitted = label_quality(annotate_meshes(verts, tracked, scene.faces, scene.intrinsics, ids, flows=flows), truth,
-                           (scene.config.height, scene.config.width))
+    size = (scene.config.height, scene.config.width)
+    fitted = label_quality(annotate_meshes(verts, tracked, scene.faces, scene.intrinsics, ids, flows=flows), truth, size)
     oracle = oracle_meshes(scene, body, OracleConfig(seed=1))
     reference = label_quality(annotate_meshes(oracle.vertices, oracle.tracked, scene.faces, scene.intrinsics, ids,
-                                              flows=flows), truth, (scene.config.height, scene.config.width))
+                                              flows=flows), truth, size)
     cat = lambda xs: np.concatenate(xs) if xs else np.array([np.nan])
+    n_view = max(ident["person_frames_in_view"], 1)
+    pick = lambda q: {k: q[k] for k in ("erroneous_removed", "good_kept", "tracks_kept")} | {
+        "delta_avg_after": q["after"]["delta_avg"], "erroneous_share_after": q["after"]["erroneous_share"],
+        "labelled_points_per_person_frame": q["after"]["labelled_points"] / n_view}
     return {
-        "scene": name, "people": int(scene.vertices.shape[0]), "tracks_found": meshes.n_people,
-        "frames_with_mesh_share": float(tracked.mean()),
-        "keypoint_error_px_median": float(np.median(cat(kp_err))),
+        "scene": name, "fps": fps, "frames": frames, "people": int(scene.vertices.shape[0]),
+        "tracks_found": meshes.n_people, **ident,
         "vertex_error_256_median": float(np.median(cat(v_err))), "vertex_error_256_mean": float(np.mean(cat(v_err))),
-        "detection_fps": frames / t_det, "fit_person_frames_per_s": float(tracks.span.sum() / t_fit),
-        "fit": {k: fitted[k] for k in ("erroneous_removed", "good_kept", "tracks_kept")} | {
-            "delta_avg_after": fitted["after"]["delta_avg"], "erroneous_share_after": fitted["after"]["erroneous_share"]},
-        "oracle": {k: reference[k] for k in ("erroneous_removed", "good_kept", "tracks_kept")} | {
-            "delta_avg_after": reference["after"]["delta_avg"],
-            "erroneous_share_after": reference["after"]["erroneous_share"]},
+        "mesh_recovery_s": t_mesh, "person_frames_per_s": float(meshes.observed.sum() / t_mesh),
+        "fit": pick(fitted), "oracle": pick(reference),
     }
+
+
+def print_synthetic(rows) -> None:
+    print(f"| scene | fps | tracks/people | meshed | ID sw | tracks per person | mirrored | v@256 med | pf/s | "
+          f"d_avg | err% | pts/pf | oracle d_avg | oracle err% | oracle pts/pf |")
+    print("|" + "---|" * 15)
+    for r in rows:
+        f, o = r["fit"], r["oracle"]
+        print(f"| {r['scene']} | {r['fps']:g} | {r['tracks_found']}/{r['people']} | {r['meshed_share']:.2f} | "
+              f"{r['identity_switches']} | {r['tracks_per_person']} | {100 * r['mirrored_share']:.1f}% | "
+              f"{r['vertex_error_256_median']:.2f} | {r['person_frames_per_s']:.1f} | {f['delta_avg_after']:.3f} | "
+              f"{100 * f['erroneous_share_after']:.1f} | {f['labelled_points_per_person_frame']:.1f} | "
+              f"{o['delta_avg_after']:.3f} | {100 * o['erroneous_share_after']:.1f} | "
+              f"{o['labelled_points_per_person_frame']:.1f} |", flush=True)
 
 
 def real_clip(out: Path):
@@ -138,29 +144,36 @@ def speed(body, repeats: int):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--fps", type=float, nargs="+", default=[30.0, 10.0])
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
+    parser.add_argument("--part", nargs="+", default=["synthetic", "real", "speed"], choices=["synthetic", "real", "speed"])
     parser.add_argument("--json", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     body = load_body_model()
     ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))
-    rows = [synthetic(body, name, kw, args.frames, ids) for name, kw in SCENES.items()]
-    print(f"{'scene':12s} {'found':>5s} {'mesh%':>6s} {'kp px':>6s} {'v@256':>6s} {'det fps':>7s} {'fit pf/s':>8s} | "
-          f"{'removed':>7s} {'kept':>5s} {'d_avg':>5s} {'err%':>5s} | oracle {'removed':>7s} {'kept':>5s} {'d_avg':>5s} {'err%':>5s}")
-    for r in rows:
-        f, o = r["fit"], r["oracle"]
-        print(f"{r['scene']:12s} {r['tracks_found']:>2d}/{r['people']:<2d} {r['frames_with_mesh_share']:6.2f} "
-              f"{r['keypoint_error_px_median']:6.1f} {r['vertex_error_256_median']:6.2f} {r['detection_fps']:7.1f} "
-              f"{r['fit_person_frames_per_s']:8.1f} | {f['erroneous_removed']:7.3f} {f['good_kept']:5.3f} "
-              f"{f['delta_avg_after']:5.3f} {100 * f['erroneous_share_after']:5.1f} | oracle {o['erroneous_removed']:7.3f} "
-              f"{o['good_kept']:5.3f} {o['delta_avg_after']:5.3f} {100 * o['erroneous_share_after']:5.1f}")
-    real = real_clip(args.out)
-    print("Sports2D demo clip (640x360):", json.dumps(real, indent=1))
-    rates = speed(body, args.repeats)
-    print(f"speed (medians of {args.repeats}; targets: detection >= 15 frames/s, fitting >= 10 person-frames/s):",
-          json.dumps(rates, indent=1))
+    report = {}
+    if "synthetic" in args.part:
+        rows = []
+        for fps in args.fps:
+            for name in args.scenes:
+                rows.append(synthetic(body, name, SCENES[name], args.frames, fps, ids, MeshRecoveryConfig()))
+                print(f"{name} at {fps:g} fps: {json.dumps({k: v for k, v in rows[-1].items() if k not in ('fit', 'oracle')})}",
+                      flush=True)
+        print(f"\nSynthetic scenes ({args.frames} frames, 640x360, 'person' style; label figures after filtering; "
+              "truth from the renderer):\n")
+        print_synthetic(rows)
+        report["synthetic"] = rows
+    if "real" in args.part:
+        report["real"] = real_clip(args.out)
+        print("Sports2D demo clip (640x360):", json.dumps(report["real"], indent=1))
+    if "speed" in args.part:
+        report["speed"] = speed(body, args.repeats)
+        print(f"speed (medians of {args.repeats}; targets: detection >= 15 frames/s, fitting >= 10 person-frames/s):",
+              json.dumps(report["speed"], indent=1))
     if args.json:
-        args.json.write_text(json.dumps({"synthetic": rows, "real": real, "speed": rates}, indent=1))
+        args.json.write_text(json.dumps(report, indent=1))
 
 
 if __name__ == "__main__":

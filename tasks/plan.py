@@ -22,6 +22,8 @@ downstream, or is declared here as execution-only / unused.
 """
 
 import functools
+import hashlib
+import json
 from pathlib import Path
 
 from anthrotap.annotate import AnnotateConfig
@@ -69,18 +71,22 @@ EXECUTION_ONLY = {
 
 #: Settings a backend does not read: out of the key while that backend is selected.
 _NOT_FIT = ("mesh_recovery.precomputed_path", "mesh_recovery.smpl_model_path", "mesh_recovery.oracle")
-_FIT_ONLY = ("mesh_recovery.detection", "mesh_recovery.tracking", "mesh_recovery.recall", "mesh_recovery.fitting",
-             "mesh_recovery.bridge_gaps")
+_FIT_ONLY = ("mesh_recovery.detection", "mesh_recovery.tracking", "mesh_recovery.reid", "mesh_recovery.recall",
+             "mesh_recovery.orientation", "mesh_recovery.fitting", "mesh_recovery.bridge_gaps")
 UNUSED_BY_BACKEND = {
     ("mesh_recovery.backend", "fit"): _NOT_FIT,
     ("mesh_recovery.backend", "precomputed"): _FIT_ONLY + ("mesh_recovery.oracle",),
     ("mesh_recovery.backend", "oracle"): _FIT_ONLY + ("mesh_recovery.precomputed_path",
                                                       "mesh_recovery.smpl_model_path"),
     ("visibility.backend", "embree"): ("visibility.device",),
+    ("flow.backend", "dis"): ("flow.precomputed_path", "flow.raft_weights", "flow.raft_iterations", "flow.raft_device"),
+    ("flow.backend", "precomputed"): ("flow.preset", "flow.raft_weights", "flow.raft_iterations", "flow.raft_device"),
+    ("flow.backend", "raft"): ("flow.preset", "flow.precomputed_path"),
 }
 
 #: Settings naming a file that the stage reads: keyed by the file's content hash, not its path.
-CONTENT_KEYED = ("mesh_recovery.precomputed_path", "mesh_recovery.smpl_model_path")
+CONTENT_KEYED = ("mesh_recovery.precomputed_path", "mesh_recovery.smpl_model_path", "flow.precomputed_path",
+                 "flow.raft_weights")
 
 #: Stages that pose meshes with the Anny body model (its model file is part of their code).
 _POSES_ANNY = ("mesh_recovery", "projection", "visibility", "export")
@@ -121,9 +127,17 @@ def _selected(config: AnnotateConfig) -> dict:
 
 
 def _content(path, setting: str) -> str:
-    if not Path(path).is_file():
-        from anthrotap.errors import InputError
+    """SHA-256 of the file a setting names; of a folder (precomputed flow as .flo files), of
+    its files' names and digests."""
+    from anthrotap.errors import InputError
 
+    path = Path(path)
+    if path.is_dir() and setting == "flow.precomputed_path":
+        from anthrotap.flow.precomputed import precomputed_digest_files
+
+        listing = [(f.name, file_digest(f)) for f in precomputed_digest_files(path)]
+        return hashlib.sha256(json.dumps(listing).encode()).hexdigest()
+    if not path.is_file():
         raise InputError(f"{path}: the file named by setting {setting} does not exist")
     return file_digest(path)
 

@@ -1,6 +1,6 @@
 """Cache keys hold everything that can change a stage's result and nothing that cannot.
 
-Walks every field of every stage's settings (each must change its stage's key and every key
+Walks every field of every stage's settings under six bases (each must change its stage's key and every key
 downstream, or be declared execution-only / unused in tasks/plan.py), and checks that code,
 library versions and model files are in the keys that depend on them.
 """
@@ -109,6 +109,8 @@ BASES = {
     "precomputed": AnnotateConfig(mesh_recovery={"backend": "precomputed"}),
     "oracle": AnnotateConfig(mesh_recovery={"backend": "oracle"}),
     "torch visibility": AnnotateConfig(visibility={"backend": "torch"}),
+    "precomputed flow": AnnotateConfig(flow={"backend": "precomputed"}),
+    "raft flow": AnnotateConfig(flow={"backend": "raft"}),
 }
 
 

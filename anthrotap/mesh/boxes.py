@@ -4,7 +4,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["keypoint_boxes", "box_iou"]
+__all__ = ["keypoint_boxes", "box_iou", "box_overlap"]
 
 
 def keypoint_boxes(keypoints, confidence, min_confidence: float = 0.3) -> np.ndarray:
@@ -38,3 +38,15 @@ def box_iou(a, b) -> np.ndarray:
     with np.errstate(all="ignore"):
         iou = inter / union
     return np.nan_to_num(iou, nan=0.0)
+
+
+def box_overlap(a, b) -> np.ndarray:
+    """Intersection over the smaller box's area of boxes a (..., 4) and b (..., 4), broadcast;
+    1 when one box lies inside the other. NaN boxes give 0."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])
+    with np.errstate(all="ignore"):
+        out = iw * ih / np.minimum(area(a), area(b))
+    return np.nan_to_num(out, nan=0.0)

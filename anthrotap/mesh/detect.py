@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .._checks import as_frames
 from .._process import worker_threads
-from .boxes import box_iou, keypoint_boxes
+from .boxes import box_overlap, keypoint_boxes
 from .pose_bundle import ensure_pose_bundle
 
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector"]
@@ -41,6 +41,8 @@ class DetectionConfig(BaseModel):
     min_tracking_confidence: float = Field(0.3, ge=0, le=1)
     max_side: int = Field(640, ge=64, description="frames are downscaled to this longest side for detection")
     tile_every: int = Field(4, ge=0, description="every n-th frame, also search square tiles for people (0: never)")
+    tile_levels: int = Field(2, ge=1, le=4, description="tile sizes: the short side, then half of it, ... "
+                             "(level k: side = short side / k, overlapping grid); small tiles find small people")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -123,7 +125,7 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     frames = as_frames(frames)
     T, H, W, _ = frames.shape
     scale = min(1.0, config.max_side / max(H, W))
-    tiles = _tile_windows(H, W) if config.tile_every else []
+    tiles = _tile_windows(H, W, config.tile_levels) if config.tile_every else []
     tile_frames = list(range(0, T, config.tile_every)) if tiles else []
     # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
     # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
@@ -147,12 +149,22 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     return Detections.from_lists(per_frame)
 
 
-def _tile_windows(H: int, W: int) -> list[tuple[int, int, int]]:
-    """Square windows (left, top, side) covering the frame, overlapping, side = the short side."""
+def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]:
+    """Square windows (left, top, side) searched for people, overlapping.
+
+    Level 1: side = the short side, along the long side (none for a near-square frame, which the
+    full-frame pass already covers). Level k > 1: side = short side / k on a grid whose windows
+    overlap by about a third, so that a person of up to two thirds of a tile is whole in one.
+    """
     side = min(H, W)
     n = int(np.ceil(max(H, W) / side)) + 1 if max(H, W) > side * 1.2 else 0
     starts = np.linspace(0, max(H, W) - side, n).round().astype(int) if n else []
-    return [(int(s), 0, side) if W >= H else (0, int(s), side) for s in starts]
+    out = [(int(s), 0, side) if W >= H else (0, int(s), side) for s in starts]
+    for k in range(2, levels + 1):
+        side = int(round(min(H, W) / k))
+        grid = lambda extent: np.linspace(0, extent - side, int(np.ceil((extent - side) / (0.67 * side))) + 1).round().astype(int)
+        out += [(int(x), int(y), side) for y in grid(H) for x in grid(W)]
+    return out
 
 
 def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig) -> dict[int, list]:
@@ -174,12 +186,19 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
 
 
 def _new_people(found, candidates) -> list:
-    """Tile candidates overlapping no person found so far (IoU < 0.4), taken in order."""
+    """Tile candidates that are nobody found so far, taken most complete first.
+
+    A person cut by a tile edge gives a partial box inside the whole one, so a candidate is a
+    duplicate when most of the smaller of the two boxes lies in the other (intersection over the
+    smaller area >= 0.5), not only when the IoU is high.
+    """
     boxes = [keypoint_boxes(xy, c) for xy, c, _ in found]
     extra = []
-    for xy, c, w in candidates:
+    order = sorted(range(len(candidates)), key=lambda i: -float((candidates[i][1] >= 0.5).sum()))
+    for i in order:
+        xy, c, w = candidates[i]
         box = keypoint_boxes(xy, c)
-        if np.isfinite(box).all() and all(box_iou(box, b) < 0.4 for b in boxes):
+        if np.isfinite(box).all() and all(box_overlap(box, b) < 0.5 for b in boxes):
             boxes.append(box)
             extra.append((xy, c, w))
     return extra

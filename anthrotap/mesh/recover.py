@@ -2,8 +2,10 @@
 
 Backends (``MeshRecoveryConfig.backend``):
 - ``"fit"`` (default, offline, shipped models only): BlazePose people and landmarks
-  (:mod:`.detection`), identity tracking (:mod:`.tracking`), crop re-runs for missed people
-  (:mod:`.recall`), then Anny fitted to each track (:mod:`.fitting`).
+  (:mod:`.detect`), identity tracking (:mod:`.track`) with tracks cut at contacts and re-linked by
+  appearance (:mod:`.reid`), crop re-runs for missed people
+  (:mod:`.recall`), left/right labelling repaired per track (:mod:`.orientation`), then Anny
+  fitted to each track (:mod:`.fit`).
 - ``"precomputed"``: results of an HMR method in the schema of :mod:`.hmr_import` (SMPL needs
   ``smpl_model_path``; Anny parameters need nothing more).
 - ``"oracle"``: the true meshes of a synthetic scene with HMR-like corruption
@@ -25,10 +27,12 @@ from ..errors import InputError
 from .fit import BodyFit, FitConfig, fit_people
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
+from .orientation import OrientationConfig, repair_left_right
 from .posed_vertices import PosedVertices, vertex_windows
 from .recall import RecallConfig, recover_missed
+from .reid import ReidConfig, relink_tracks
 from ..synth.oracle import OracleConfig
-from .track import PersonTracks, TrackingConfig, track_people
+from .track import PersonTracks, TrackingConfig, drop_short_tracks, track_people
 
 __all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr",
            "meshes_from_oracle", "mesh_arrays", "meshes_from_arrays"]
@@ -42,7 +46,9 @@ class MeshRecoveryConfig(BaseModel):
     backend: Literal["fit", "precomputed", "oracle"] = "fit"
     detection: DetectionConfig = DetectionConfig()
     tracking: TrackingConfig = TrackingConfig()
+    reid: ReidConfig = ReidConfig()
     recall: RecallConfig = RecallConfig()
+    orientation: OrientationConfig = OrientationConfig()
     fitting: FitConfig = FitConfig()
     bridge_gaps: bool = Field(True, description="frames inside bridged gaps get the smoothed mesh and count as tracked")
     precomputed_path: Path | None = Field(None, description="schema .npz for the precomputed backend")
@@ -199,12 +205,17 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     K = intrinsics or Intrinsics.default(W, H)
     body = body or load_body_model()
     det = detections if detections is not None else detect_people(frames, fps, config.detection)
-    tracks = track_people(det, config.tracking)
+    # short tracks are dropped only after crop re-runs: a person found by the tile search every
+    # few frames becomes a full track once the crops fill in the frames between
+    tracks = track_people(det, config.tracking.model_copy(update={"min_track_frames": 2}))
     tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall)
+    tracks, reid_stats = relink_tracks(frames, tracks, config.reid, config.recall.max_gap)
+    tracks = drop_short_tracks(tracks, config.tracking.min_track_frames)
+    tracks, orientation_stats = repair_left_right(tracks, config.orientation)
     sel = BLAZEPOSE_TO_FIT
     fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
                      tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body, config.fitting)
-    stats = {"detected_per_frame": det.count.tolist(), "recall": recall_stats,
+    stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats, "orientation": orientation_stats,
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum())}
     return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
 

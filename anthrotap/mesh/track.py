@@ -18,7 +18,7 @@ from scipy.optimize import linear_sum_assignment
 from .boxes import box_iou, keypoint_boxes
 from .detect import Detections
 
-__all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "predicted_boxes"]
+__all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "predicted_boxes", "drop_short_tracks"]
 
 _BIG = 1e6
 
@@ -31,7 +31,8 @@ class TrackingConfig(BaseModel):
     max_cost: float = Field(1.0, gt=0, description="refuse matches above this cost")
     iou_weight: float = Field(0.5, ge=0, description="weight of (1 - box IoU) in the cost")
     max_gap: int = Field(15, ge=0, description="bridge gaps up to this many frames; longer ones end the track")
-    min_track_frames: int = Field(10, ge=1, description="drop tracks observed in fewer frames")
+    min_track_frames: int = Field(10, ge=1, description="drop tracks observed in fewer frames (mesh recovery "
+                                  "counts them after crop re-runs)")
     min_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below this do not count for matching")
     duplicate_distance: float = Field(0.15, ge=0, description="merge detections closer than this (box diagonals)")
 
@@ -175,3 +176,10 @@ def predicted_boxes(tracks: PersonTracks, min_confidence: float = 0.3) -> np.nda
         for c in range(4):
             out[p, span, c] = np.interp(span, idx, boxes[p, idx, c])
     return out
+
+
+def drop_short_tracks(tracks: PersonTracks, min_frames: int) -> PersonTracks:
+    """The tracks observed in at least ``min_frames`` frames (order kept)."""
+    keep = tracks.observed.sum(1) >= min_frames
+    return PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep], tracks.observed[keep],
+                        tracks.bridged[keep])

@@ -8,10 +8,11 @@ import numpy as np
 
 from ..camera import project
 from ..metrics import position_accuracy, trajectory_complexity, trajectory_diversity
-from ..pipeline import Annotation, project_tracks
-from .scene import SyntheticScene, ground_truth_visibility
+from ..pipeline import Annotation
+from .referee import pinhole, rendered_truth
+from .scene import SyntheticScene
 
-__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "align_people", "ERROR_PX_256"]
+__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "align_people", "identity_figures", "ERROR_PX_256"]
 
 #: A label is wrong when it is further than this from the truth at the 256-px scale.
 ERROR_PX_256 = 4.0
@@ -32,17 +33,12 @@ class GroundTruth:
 
 
 def ground_truth_tracks(scene: SyntheticScene, vertex_ids) -> GroundTruth:
-    """Exact tracks and visibility of the sampled vertices of every person (N = P * Q)."""
-    P, T = scene.vertices.shape[:2]
-    ids = np.asarray(vertex_ids, np.int64)
-    projected = project_tracks(scene.vertices, np.ones((P, T), bool), ids, scene.intrinsics)
-
-    def per_track(vis):  # (P, T, Q) -> (N, T), track n = p * Q + q
-        return vis.transpose(0, 2, 1).reshape(P * len(ids), T) & projected.in_view
-
-    vis = per_track(ground_truth_visibility(scene, ids))
-    vis_people = per_track(ground_truth_visibility(scene, ids, with_occluders=False)) if scene.occluders else vis.copy()
-    return GroundTruth(projected.tracks, vis, vis_people)
+    """True tracks and visibility of the sampled vertices of every person (N = P * Q), from the
+    renderer (:func:`~anthrotap.synth.referee.rendered_truth`: depth and face-id buffers and the
+    pinhole formula), not from the projection and ray casting under test."""
+    truth = rendered_truth(scene, vertex_ids)
+    people = rendered_truth(scene, vertex_ids, with_occluders=False) if scene.occluders else truth
+    return GroundTruth(truth.tracks.astype(np.float32), truth.visible, people.visible.copy())
 
 
 def label_quality(annotation: Annotation, truth: GroundTruth, size_hw) -> dict:
@@ -127,3 +123,82 @@ def align_people(vertices, tracked, scene: SyntheticScene, stride: int = 50):
             out_v[g], out_t[g] = vertices[p], tracked[p]
             matches.append((int(p), int(g)))
     return out_v, out_t, matches
+
+
+#: FIT keypoint pairs that a left-right mirror exchanges (shoulders .. big toes; the face is left out).
+_MIRROR_PAIRS = (("left_shoulder", "right_shoulder"), ("left_elbow", "right_elbow"), ("left_wrist", "right_wrist"),
+                 ("left_hip", "right_hip"), ("left_knee", "right_knee"), ("left_ankle", "right_ankle"),
+                 ("left_heel", "right_heel"), ("left_big_toe", "right_big_toe"))
+
+
+def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min_in_view: float = 0.5,
+                     stride: int = 50) -> dict:
+    """Identity, recall and mirroring of recovered people against the scene, frame by frame.
+
+    Each frame, tracked recovered people are matched to scene people (Hungarian on the mean 2D
+    distance of every ``stride``-th vertex, refused above a third of the person's box height).
+
+    Parameters
+    ----------
+    vertices : (P, T, V, 3) recovered camera-frame vertices (NaN where not tracked)
+    tracked : (P, T) bool
+    scene : the scene (Pg people)
+    keypoints_of : callable (B, V, 3) vertices -> (B, K, 3) keypoints named as
+        :data:`anthrotap.mesh.landmarks.FIT_NAMES` (the body model's regressor)
+
+    Returns
+    -------
+    dict: ``person_frames_in_view`` (scene people with at least ``min_in_view`` of their vertices
+    in the image), ``meshed_share`` (those with a matched mesh), ``identity_switches`` (a scene
+    person's matched track changes from one matched frame to the next), ``tracks_per_person``
+    (distinct tracks matched to each scene person in at least 3 frames), ``mirrored_share``
+    (matched person-frames whose keypoints lie closer to the truth mirrored left-right than to the
+    truth: limbs on the wrong side), ``false_tracks`` (recovered tracks never matched).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    from ..mesh.landmarks import FIT_NAMES
+
+    K = scene.intrinsics
+    Pg, T = scene.vertices.shape[:2]
+    P = vertices.shape[0]
+    pick = np.arange(0, scene.vertices.shape[2], stride)
+    truth = np.stack([pinhole(scene.vertices[:, t, pick], K.fx, K.fy, K.cx, K.cy) for t in range(T)], 1)
+    inside = (truth[..., 0] >= 0) & (truth[..., 0] < K.width) & (truth[..., 1] >= 0) & (truth[..., 1] < K.height)
+    in_view = inside.mean(-1) >= min_in_view  # (Pg, T)
+    height = np.ptp(truth[..., 1], axis=-1)  # (Pg, T)
+    left = [FIT_NAMES.index(a) for a, _ in _MIRROR_PAIRS]
+    right = [FIT_NAMES.index(b) for _, b in _MIRROR_PAIRS]
+    match = np.full((Pg, T), -1)
+    mirrored = []
+    for t in range(T):
+        live = np.flatnonzero(tracked[:, t])
+        if not len(live):
+            continue
+        est = pinhole(np.asarray(vertices[live, t])[:, pick], K.fx, K.fy, K.cx, K.cy)
+        cost = np.nanmean(np.linalg.norm(est[:, None] - truth[None, :, t], axis=-1), -1)  # (L, Pg)
+        cost = np.where(cost < height[None, :, t] / 3, cost, 1e9)
+        for r, g in zip(*linear_sum_assignment(cost)):
+            if cost[r, g] < 1e9:
+                match[g, t] = live[r]
+        for g in np.flatnonzero(match[:, t] >= 0):
+            kp_est = pinhole(keypoints_of(np.asarray(vertices[match[g, t], t])[None])[0], K.fx, K.fy, K.cx, K.cy)
+            kp_gt = pinhole(keypoints_of(scene.vertices[g, t][None])[0], K.fx, K.fy, K.cx, K.cy)
+            flipped = kp_gt.copy()
+            flipped[left], flipped[right] = kp_gt[right], kp_gt[left]
+            sel = left + right
+            direct = np.linalg.norm(kp_est[sel] - kp_gt[sel], axis=-1).mean()
+            mirror = np.linalg.norm(kp_est[sel] - flipped[sel], axis=-1).mean()
+            mirrored.append(bool(mirror < 0.5 * direct))
+    switches, per_person = 0, []
+    for g in range(Pg):
+        seq = match[g][match[g] >= 0]
+        switches += int((seq[1:] != seq[:-1]).sum())
+        ids, counts = np.unique(seq, return_counts=True)
+        per_person.append(int((counts >= 3).sum()))
+    n_view = int(in_view.sum())
+    return {"person_frames_in_view": n_view,
+            "meshed_share": float(((match >= 0) & in_view).sum() / n_view) if n_view else float("nan"),
+            "identity_switches": switches, "tracks_per_person": per_person,
+            "mirrored_share": float(np.mean(mirrored)) if mirrored else float("nan"),
+            "false_tracks": int(len(set(range(P)) - set(match[match >= 0].tolist())))}

@@ -32,7 +32,7 @@ class SceneConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    n_people: int = Field(2, ge=1, le=4)
+    n_people: int = Field(2, ge=1, le=8)
     n_frames: int = Field(48, ge=2)
     fps: float = Field(30.0, gt=0)
     width: int = Field(640, ge=16)
@@ -42,6 +42,7 @@ class SceneConfig(BaseModel):
     camera_motion: bool = Field(False, description="slow pan and drift of the camera")
     depth_range_m: tuple[float, float] = Field((3.5, 6.5), description="people's distance from the camera")
     motion_speed: float = Field(1.0, gt=0, description="scales the body-motion frequencies")
+    leave_and_return: bool = Field(False, description="the first person walks out of view and comes back")
     seed: int = 0
 
 
@@ -124,9 +125,9 @@ def _occluders(config: SceneConfig, rng: np.random.Generator, ground_y: float) -
     return meshes
 
 
-def _background(depth: float = 14.0, half_w: float = 16.0, half_h: float = 10.0) -> Mesh:
+def _background(depth: float = 14.0) -> Mesh:
     """A wall facing the camera, split in a grid so the texture coordinates interpolate well."""
-    n = 8
+    n, half_w, half_h = 8, 16.0 * depth / 14.0, 10.0 * depth / 14.0
     xs, ys = np.meshgrid(np.linspace(-half_w, half_w, n + 1), np.linspace(-half_h, half_h, n + 1))
     verts = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, depth)], 1)
     idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
@@ -166,6 +167,8 @@ def generate_scene(config: SceneConfig, body: BodyModel) -> SyntheticScene:
         direction = 1.0 if p % 2 == 0 else -1.0  # alternate directions: paths cross mid-clip
         speed = direction * rng.uniform(*WALK_SPEED_M_S)
         x = np.clip(rng.uniform(-0.3, 0.3) * half + speed * (sec - duration / 2), -half, half)
+        if config.leave_and_return and p == 0:  # out past the left edge and back, once per clip
+            x = half * (0.3 - 2.6 * np.sin(np.pi * sec / duration) ** 2)
         z = depths[p] + wave(0.3, (0.1, 0.3))
         y = ground_y - feet[p] + wave(0.03, (1.0, 2.0))
         yaw0 = rng.uniform(-0.8, 0.8) + (np.pi if rng.uniform() < 0.25 else 0.0)  # some face away
@@ -181,7 +184,7 @@ def generate_scene(config: SceneConfig, body: BodyModel) -> SyntheticScene:
         verts[p] = body.posed_vertices(body_pose[p], phenotype[p:p + 1], go[p], tr[p])
     tints = rng.uniform(0.35, 0.95, (P, 3)).astype(np.float32)
     return SyntheticScene(config, K, body.faces, phenotype, body_pose, go, tr, verts, world_to_camera,
-                          _occluders(config, rng, ground_y), _background(), tints)
+                          _occluders(config, rng, ground_y), _background(max(14.0, config.depth_range_m[1] + 6.0)), tints)
 
 
 def ground_truth_visibility(scene: SyntheticScene, query_indices=None, with_occluders: bool = True) -> np.ndarray:

@@ -60,3 +60,41 @@ def test_oracle_exact_and_corrupted(body, scene):
     assert noisy.burst.any() and not noisy.tracked.all()
     err = np.linalg.norm(noisy.vertices - scene.vertices, axis=-1).max(-1)  # (P, T) metres
     assert err[noisy.burst].mean() > 2 * err[~noisy.burst].mean()
+
+
+def test_rendered_truth_agrees_with_ray_casting(scene):
+    """The benchmarks' referee (depth and face-id buffers of the rasteriser) and the project's
+    ray casting are independent implementations; they disagree only on silhouette vertices."""
+    from anthrotap.synth.referee import rendered_truth
+
+    ids = np.arange(0, scene.vertices.shape[2], 5)
+    truth = rendered_truth(scene, ids)
+    P, T = scene.vertices.shape[:2]
+    per_track = lambda v: v.transpose(0, 2, 1).reshape(P * len(ids), T)
+    ray = per_track(ground_truth_visibility(scene, ids)) & truth.in_view
+    m = truth.in_view
+    assert m.sum() > 5000 and 0.2 < truth.visible[m].mean() < 0.8
+    assert (truth.visible == ray)[m].mean() > 0.95  # 192x108: silhouettes are a large share of vertices
+    people_only = rendered_truth(scene, ids, with_occluders=False)
+    assert (~truth.visible & people_only.visible).sum() > 20  # the occluders hide vertices here too
+    # pinhole positions: the camera's own projection, written out independently
+    xy, _ = project(scene.vertices[:, :, ids], scene.intrinsics)
+    np.testing.assert_allclose(truth.tracks, np.moveaxis(xy, 2, 1).reshape(P * len(ids), T, 2), atol=1e-3)
+
+
+def test_rendered_truth_hand_made_wall(body):
+    """A person behind an opaque wall standing between them and the camera: nothing visible;
+    move the wall behind them: the front of the body is visible, the back is not."""
+    from anthrotap.synth.referee import rendered_truth
+    from anthrotap.synth.scene import Mesh
+
+    base = generate_scene(SceneConfig(n_people=1, n_frames=2, width=96, height=64, seed=3), body)
+    z = float(base.vertices[0, 0, :, 2].mean())
+    wall = lambda depth: Mesh(np.array([[-20, -20, depth], [20, -20, depth], [20, 20, depth], [-20, 20, depth]], float),
+                              np.array([[0, 1, 2], [0, 2, 3]]))
+    ids = np.arange(0, body.n_vertices, 11)
+    blocked = SyntheticScene(**{**base.__dict__, "occluders": [wall(z - 1.0)]})
+    assert rendered_truth(blocked, ids).in_view.any() and not rendered_truth(blocked, ids).visible.any()
+    behind = SyntheticScene(**{**base.__dict__, "occluders": [wall(z + 2.0)]})
+    vis = rendered_truth(behind, ids).visible[:, 0][rendered_truth(behind, ids).in_view[:, 0]]
+    assert 0.25 < vis.mean() < 0.75  # about the half of the body facing the camera

@@ -1,10 +1,17 @@
-"""Dense optical flow between consecutive frames with OpenCV DIS.
+"""Dense optical flow between consecutive frames: the flow stage.
 
 Works on a video as frames (T, H, W, 3) uint8 RGB. Produces forward flows F_{t->t+1} and
 backward flows F_{t+1->t}, each (T-1, H, W, 2) float32 with [..., 0] = dx and [..., 1] = dy in
 pixels (pixel centres at integer coordinates): frame_t(x) ~ frame_{t+1}(x + F_{t->t+1}(x)).
+
+Backends (``FlowConfig.backend``):
+- ``"dis"`` (default): OpenCV DIS, here;
+- ``"precomputed"``: flows computed elsewhere (e.g. SEA-RAFT), read from files
+  (:mod:`.precomputed`: a ``.npz`` or a folder of ``.flo`` files);
+- ``"raft"``: a RAFT model (torchvision's architecture, :mod:`.raft`) with user-supplied weights.
 """
 
+from pathlib import Path
 from typing import Iterator, Literal
 
 import cv2
@@ -26,10 +33,15 @@ class FlowConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
+    backend: Literal["dis", "precomputed", "raft"] = "dis"
     preset: Literal["ultrafast", "fast", "medium"] = Field(
         "medium", description="OpenCV DIS preset (medium: ~0.2 px EPE, fast: ~0.4 px at 640x360)"
     )
     threads: int = Field(0, ge=0, description="OpenCV threads; 0 keeps OpenCV's default")
+    precomputed_path: Path | None = Field(None, description="flows of this video: .npz or a folder of .flo files")
+    raft_weights: Path | None = Field(None, description="state dict of torchvision's raft_large or raft_small")
+    raft_iterations: int = Field(12, ge=1, le=64, description="RAFT refinement iterations")
+    raft_device: str = Field("cpu", description="torch device of the RAFT backend")
 
 
 def _gray(frame: np.ndarray) -> np.ndarray:
@@ -53,15 +65,33 @@ def _checked_frames(frames):
 
 
 def iter_flows(frames, config: FlowConfig | None = None, quantised: bool = False) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Forward and backward DIS flow of each consecutive pair, one pair at a time.
+    """Forward and backward flow of each consecutive pair, one pair at a time, by the configured backend.
 
     frames : (T, H, W, 3) uint8 RGB or (T, H, W) gray, any array-like read by ``frames[t]``
-    (a cache array streams from disk). Each frame is converted once and used by its two pairs.
+    (a cache array streams from disk). Each frame is read once and used by its two pairs.
 
     Yields T-1 pairs (F_{t->t+1}, F_{t+1->t}), each (H, W, 2) float32 (float16 if ``quantised``).
     """
     config = config or FlowConfig()
     frames = _checked_frames(frames)
+    if config.backend == "precomputed":
+        from ..errors import InputError
+        from .precomputed import iter_precomputed
+
+        if config.precomputed_path is None:
+            raise InputError("flow: backend 'precomputed' needs precomputed_path")
+        pairs = iter_precomputed(config.precomputed_path, int(frames.shape[0]), frames.shape[1:3])
+    elif config.backend == "raft":
+        from .raft import iter_raft
+
+        pairs = iter_raft(frames, config)
+    else:
+        pairs = _iter_dis(frames, config)
+    for f, b in pairs:
+        yield (quantise_flow(f), quantise_flow(b)) if quantised else (f, b)
+
+
+def _iter_dis(frames, config: FlowConfig) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     T = int(frames.shape[0])
     if config.threads:
         cv2.setNumThreads(config.threads)
@@ -69,13 +99,12 @@ def iter_flows(frames, config: FlowConfig | None = None, quantised: bool = False
     previous = _gray(frames[0]) if T else None
     for t in range(T - 1):
         current = _gray(frames[t + 1])
-        f, b = flow_pair(dis, previous, current)
-        yield (quantise_flow(f), quantise_flow(b)) if quantised else (f, b)
+        yield flow_pair(dis, previous, current)
         previous = current
 
 
 def compute_flows(frames, config: FlowConfig | None = None, quantised: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Forward and backward DIS flow for every consecutive pair (all in memory; see
+    """Forward and backward flow for every consecutive pair (all in memory; see
     :func:`iter_flows` to stream them).
 
     Parameters

@@ -1,0 +1,253 @@
+"""Identity across crossings and re-entries: cut person tracks where they touch, re-link by appearance.
+
+Frame-to-frame tracking (:mod:`.track`) keeps an identity while a person moves smoothly, but
+where two people overlap it may follow the wrong one, and a person who leaves and comes back
+(or is hidden longer than ``max_gap``) gets a new track. Here:
+
+1. **Appearance** per observed frame: a hue-saturation histogram of the torso (the quadrilateral
+   of shoulders and hips) and of the thighs, from the frames at full resolution.
+2. **Cut** every track in each episode where its box overlaps another track's (IoU above
+   ``contact_iou``), at the frame of the largest overlap: before and after the contact, the
+   identities are open again. The pieces are tracklets.
+3. **Re-link** tracklet ends to later tracklet starts by one assignment (Hungarian): cost =
+   Bhattacharyya distance of the mean appearances (end of one, start of the other) + motion
+   (distance of the predicted box centre to the start box, in box diagonals) for gaps up to
+   ``motion_frames``; links above ``max_cost`` are refused. A person who comes back far away
+   after a long gap costs appearance alone plus ``reentry_cost``. Two tracklets that overlap in
+   time are never linked.
+
+The result has the same fields as the input tracks, ordered by first frame.
+"""
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.optimize import linear_sum_assignment
+
+from .._checks import as_frames
+from .boxes import box_iou, keypoint_boxes
+from .landmarks import BLAZEPOSE_NAMES
+from .track import PersonTracks, bridged_frames
+
+__all__ = ["ReidConfig", "relink_tracks", "appearance_descriptors"]
+
+_I = BLAZEPOSE_NAMES.index
+_TORSO = [_I("left_shoulder"), _I("right_shoulder"), _I("right_hip"), _I("left_hip")]
+_THIGHS = [(_I("left_hip"), _I("left_knee")), (_I("right_hip"), _I("right_knee"))]
+_H_BINS, _S_BINS = 12, 4
+
+
+class ReidConfig(BaseModel):
+    """Cut-and-relink settings."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    enabled: bool = True
+    contact_iou: float = Field(0.15, ge=0, le=1, description="boxes overlapping this much cut both tracks")
+    max_cost: float = Field(0.6, gt=0, description="refuse links costing more")
+    motion_weight: float = Field(0.5, ge=0, description="per box diagonal of the predicted start position")
+    motion_frames: int = Field(30, ge=0, description="gaps up to this long are also judged by motion")
+    reentry_cost: float = Field(0.15, ge=0, description="added to links past motion_frames (appearance alone)")
+    min_confidence: float = Field(0.5, ge=0, le=1, description="landmarks outlining the torso must be this sure")
+    min_torso_px: float = Field(6.0, ge=1, description="torsos smaller than this (px) give no appearance")
+
+
+def _polygon_hist(hsv: np.ndarray, points: np.ndarray, thickness: int = 0) -> tuple[np.ndarray, int]:
+    """Hue-saturation histogram (flat, unnormalised) of the pixels inside a polygon (or along a
+    thick line when ``thickness`` > 0), and the pixel count."""
+    H, W = hsv.shape[:2]
+    x0, y0 = np.floor(points.min(0) - thickness).astype(int)
+    x1, y1 = np.ceil(points.max(0) + thickness).astype(int) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return np.zeros(_H_BINS * _S_BINS, np.float64), 0
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    local = np.round(points - [x0, y0]).astype(np.int32)
+    if thickness:
+        cv2.line(mask, tuple(int(v) for v in local[0]), tuple(int(v) for v in local[1]), 1, thickness)
+    else:
+        cv2.fillConvexPoly(mask, local, 1)
+    hist = cv2.calcHist([np.ascontiguousarray(hsv[y0:y1, x0:x1])], [0, 1], mask, [_H_BINS, _S_BINS], [0, 180, 0, 256])
+    return hist.ravel().astype(np.float64), int(mask.sum())
+
+
+def appearance_descriptors(frames, tracks: PersonTracks, config: ReidConfig | None = None) -> np.ndarray:
+    """Per track and frame, an appearance descriptor (torso and thigh colour).
+
+    Parameters
+    ----------
+    frames : (T, H, W, 3) uint8 RGB, the frames the keypoints are in (read once each)
+    tracks : BlazePose-33 person tracks
+
+    Returns
+    -------
+    (P, T, D) float32 square roots of the normalised histograms (Bhattacharyya coefficient =
+    dot product), NaN where not observed or too small to see.
+    """
+    config = config or ReidConfig()
+    frames = as_frames(frames)
+    P, T = tracks.observed.shape
+    D = 2 * _H_BINS * _S_BINS
+    out = np.full((P, T, D), np.nan, np.float32)
+    for t in range(T):
+        people = np.flatnonzero(tracks.observed[:, t])
+        if not len(people):
+            continue
+        hsv = None
+        for p in people:
+            kp, conf = tracks.keypoints[p, t], tracks.confidence[p, t]
+            if (conf[_TORSO] < config.min_confidence).any() or not np.isfinite(kp[_TORSO]).all():
+                continue
+            torso = kp[_TORSO].astype(np.float64)
+            if np.ptp(torso[:, 1]) < config.min_torso_px:
+                continue
+            if hsv is None:
+                hsv = cv2.cvtColor(np.asarray(frames[t]), cv2.COLOR_RGB2HSV)
+            centre = torso.mean(0)
+            h_torso, n = _polygon_hist(hsv, centre + 0.8 * (torso - centre))  # inside the outline
+            if n < 4:
+                continue
+            h_legs = np.zeros_like(h_torso)
+            width = max(2, int(round(0.25 * np.linalg.norm(torso[0] - torso[1]))))
+            for a, b in _THIGHS:
+                if conf[a] >= config.min_confidence and conf[b] >= config.min_confidence:
+                    h_legs += _polygon_hist(hsv, kp[[a, b]].astype(np.float64), width)[0]
+            parts = [h / h.sum() if h.sum() > 0 else h for h in (h_torso, h_legs)]
+            weight = np.array([0.6, 0.4]) if parts[1].sum() > 0 else np.array([1.0, 0.0])
+            desc = np.concatenate([np.sqrt(w * part) for w, part in zip(weight, parts)])
+            out[p, t] = desc
+    return out
+
+
+def _contact_cuts(tracks: PersonTracks, contact_iou: float) -> list[list[int]]:
+    """Per track, the frames at which to cut (a piece starts there)."""
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)  # (P, T, 4)
+    P, T = tracks.observed.shape
+    cuts: list[set] = [set() for _ in range(P)]
+    for p in range(P):
+        for q in range(p + 1, P):
+            both = tracks.observed[p] & tracks.observed[q]
+            if not both.any():
+                continue
+            iou = np.where(both, box_iou(boxes[p], boxes[q]), 0.0)
+            touching = iou > contact_iou
+            idx = np.flatnonzero(touching)
+            if not len(idx):
+                continue
+            episodes = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+            for ep in episodes:
+                t_cut = int(ep[np.argmax(iou[ep])])
+                cuts[p].add(t_cut)
+                cuts[q].add(t_cut)
+    return [sorted(c) for c in cuts]
+
+
+def _mean_desc(desc: np.ndarray, frames: np.ndarray) -> np.ndarray | None:
+    ok = frames[np.isfinite(desc[frames]).all(-1)]
+    if not len(ok):
+        return None
+    m = desc[ok].mean(0)
+    return m / max(np.linalg.norm(m), 1e-9)
+
+
+def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None,
+                  max_gap: int = 15) -> tuple[PersonTracks, dict]:
+    """Cut tracks at contacts and re-link the pieces by appearance and motion.
+
+    Parameters
+    ----------
+    frames : (T, H, W, 3) uint8 RGB
+    tracks : person tracks (left alone; new ones are returned)
+    max_gap : gaps bridged in the result (as tracking)
+
+    Returns
+    -------
+    tracks : PersonTracks, ordered by first frame
+    stats : {"tracks_in", "tracklets", "links", "tracks_out", "joined_across_tracks" (links between pieces
+        of different input tracks: re-entries joined and swaps undone)}
+    """
+    config = config or ReidConfig()
+    P, T = tracks.observed.shape
+    stats = {"tracks_in": P, "tracklets": P, "links": 0, "tracks_out": P}
+    if not config.enabled or P == 0:
+        return tracks, stats
+    desc = appearance_descriptors(frames, tracks, config)
+    cuts = _contact_cuts(tracks, config.contact_iou)
+    pieces = []  # (track, frames)
+    for p in range(P):
+        obs = np.flatnonzero(tracks.observed[p])
+        for part in np.split(obs, np.searchsorted(obs, cuts[p])):
+            if len(part):
+                pieces.append((p, part))
+    n = len(pieces)
+    stats["tracklets"] = n
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
+    window = 10  # frames of appearance at each end of a piece
+
+    def centre(b):
+        return np.array([(b[0] + b[2]) / 2, (b[1] + b[3]) / 2])
+
+    ends, starts = [], []
+    for p, part in pieces:
+        ends.append(_mean_desc(desc[p], part[-window:]))
+        starts.append(_mean_desc(desc[p], part[:window]))
+    cost = np.full((n, n), np.inf)
+    for i, (p, a) in enumerate(pieces):
+        b_end = boxes[p, a[-1]]
+        prev = a[-min(len(a), 4)]
+        vel = (centre(b_end) - centre(boxes[p, prev])) / max(a[-1] - prev, 1)
+        diag = max(np.hypot(b_end[2] - b_end[0], b_end[3] - b_end[1]), 1.0)
+        for j, (q, b) in enumerate(pieces):
+            if b[0] <= a[-1]:
+                continue
+            gap = b[0] - a[-1]
+            if ends[i] is not None and starts[j] is not None:
+                appearance = float(np.sqrt(max(0.0, 1.0 - float(ends[i] @ starts[j]))))
+            else:
+                appearance = 0.5  # unknown: only motion can justify the link
+            if gap <= config.motion_frames:
+                predicted = centre(b_end) + vel * gap
+                motion = np.linalg.norm(centre(boxes[q, b[0]]) - predicted) / diag
+                c = appearance + config.motion_weight * min(motion, 4.0)
+            else:
+                c = appearance + config.reentry_cost
+            cost[i, j] = c
+    # a piece already continued by its own track (no contact cut) prefers that continuation only
+    # through the costs: every link, old or new, competes in one assignment
+    big = 1e6
+    rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, big))
+    nxt = {}
+    for i, j in zip(rows, cols):
+        if cost[i, j] <= config.max_cost:
+            nxt[i] = j
+    has_prev = set(nxt.values())
+    chains = []
+    for i in range(n):
+        if i in has_prev:
+            continue
+        chain = [i]
+        while chain[-1] in nxt:
+            chain.append(nxt[chain[-1]])
+        chains.append(chain)
+    stats["links"] = len(nxt)
+    # rebuild
+    K = tracks.keypoints.shape[2]
+    Pn = len(chains)
+    kp = np.full((Pn, T, K, 2), np.nan, np.float32)
+    conf = np.zeros((Pn, T, K), np.float32)
+    world = np.full((Pn, T, K, 3), np.nan, np.float32)
+    observed = np.zeros((Pn, T), bool)
+    order = sorted(range(Pn), key=lambda c: min(pieces[i][1][0] for i in chains[c]))
+    joined = 0
+    for new, c in enumerate(order):
+        owners = []
+        for i in chains[c]:
+            p, part = pieces[i]
+            kp[new, part], conf[new, part], world[new, part] = (tracks.keypoints[p, part], tracks.confidence[p, part],
+                                                               tracks.world[p, part])
+            observed[new, part] = True
+            owners.append(p)
+        joined += int(sum(a != b for a, b in zip(owners[:-1], owners[1:])))
+    stats["tracks_out"] = Pn
+    stats["joined_across_tracks"] = joined
+    return PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap)), stats
