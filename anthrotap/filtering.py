@@ -15,7 +15,9 @@ A transition exists only where the point is tracked at t and t+1; ``e`` and ``c`
 it does not. Per track, R = sum(e * v_t * c) / (sum(v_t * c) + eps_ratio) over existing
 transitions; the track is rejected iff R > tau_ratio, or (our addition, ``min_checked``) if fewer
 than ``min_checked`` of its visible transitions have reliable flow, since then nothing confirmed
-it. In kept tracks, transitions with e = 1 are invalid for training.
+it. In kept tracks, transitions with e = 1 are invalid for training (with
+``invalid_needs_reliable``, only those where c = 1 as well: where the flow is unreliable it
+cannot say the mesh is wrong).
 """
 
 from typing import NamedTuple
@@ -42,6 +44,8 @@ class FilterParams(BaseModel):
     min_checked: int = Field(1, ge=0, description="fewest visible transitions with reliable flow a kept track needs "
                                                   "(0: the paper's rule alone, which keeps a track the flow never "
                                                   "checked, e.g. on a garbage video, since R = 0 there)")
+    invalid_needs_reliable: bool = Field(False, description="in kept tracks, drop a transition with e = 1 only where "
+                                         "the flow is reliable (c = 1); False: the paper's rule, every e = 1 is dropped")
 
 
 class FilterResult(NamedTuple):
@@ -107,7 +111,8 @@ def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterPa
     checked = counted.sum(axis=1)
     ratio = (erroneous & counted).sum(axis=1) / (checked + params.eps_ratio)
     keep = (ratio <= params.tau_ratio) & (checked >= params.min_checked)
-    valid = exists & keep[:, None] & ~erroneous
+    dropped = erroneous & reliable if params.invalid_needs_reliable else erroneous
+    valid = exists & keep[:, None] & ~dropped
     return FilterResult(reliable, erroneous, ratio, keep, valid, exists)
 
 
@@ -128,7 +133,7 @@ def training_visibility(result: FilterResult, tracked, visible) -> np.ndarray:
     """
     tracked = np.asarray(tracked, bool)
     visible = np.asarray(visible, bool)
-    bad = result.exists & result.erroneous
+    bad = result.exists & result.keep[:, None] & ~result.valid_transition  # dropped transitions of kept tracks
     touched = np.zeros_like(visible)
     touched[:, :-1] |= bad
     touched[:, 1:] |= bad

@@ -200,7 +200,8 @@ def test_library_versions_that_shape_numbers_are_in_the_keys():
     for dist in ("mediapipe", "torch", "anny", "warp-lang", "numpy"):
         assert libs["mesh_recovery"][dist] == md.version(dist)
     assert libs["visibility"]["embreex"] == md.version("embreex")
-    assert "torch" not in libs["flow"] and "mediapipe" not in libs["filtering"]
+    # flow reaches torch through its RAFT backend (conservative: a torch upgrade re-runs DIS flow too)
+    assert "torch" in libs["flow"] and "mediapipe" not in libs["flow"] and "mediapipe" not in libs["filtering"]
     for stage_libs in libs.values():
         assert not set(stage_libs) & {"pydantic", "prefect", "typer", "zarr"}
 

@@ -6,7 +6,7 @@ BlazePose (mediapipe) numbers its landmarks 0..32; COCO-17 keypoints are a subse
 
 import numpy as np
 
-__all__ = ["BLAZEPOSE_NAMES", "COCO_NAMES", "BLAZEPOSE_TO_COCO", "COCO_HIPS", "COCO_SHOULDERS", "COCO_FLIP",
+__all__ = ["BLAZEPOSE_FLIP", "BLAZEPOSE_NAMES", "COCO_NAMES", "BLAZEPOSE_TO_COCO", "COCO_HIPS", "COCO_SHOULDERS", "COCO_FLIP",
            "FIT_NAMES", "BLAZEPOSE_TO_FIT", "to_coco"]
 
 BLAZEPOSE_NAMES = (
@@ -21,6 +21,9 @@ COCO_NAMES = (
     "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip", "left_knee", "right_knee",
     "left_ankle", "right_ankle",
 )
+#: BlazePose index of each landmark's left/right mirror.
+BLAZEPOSE_FLIP = np.array([BLAZEPOSE_NAMES.index(n.replace("left", "#").replace("right", "left").replace("#", "right"))
+                           for n in BLAZEPOSE_NAMES], np.int64)
 BLAZEPOSE_TO_COCO = np.array([BLAZEPOSE_NAMES.index(n) for n in COCO_NAMES], np.int64)
 COCO_HIPS = (11, 12)
 COCO_SHOULDERS = (5, 6)

@@ -4,7 +4,7 @@ Frame-to-frame tracking (:mod:`.track`) keeps an identity while a person moves s
 where two people overlap it may follow the wrong one, and a person who leaves and comes back
 (or is hidden longer than ``max_gap``) gets a new track. Here:
 
-1. **Appearance** per observed frame: a hue-saturation histogram of the torso (the quadrilateral
+1. **Appearance** per observed frame: a hue-saturation-value histogram of the torso (the quadrilateral
    of shoulders and hips) and of the thighs, from the frames at full resolution.
 2. **Cut** every track in each episode where its box overlaps another track's (IoU above
    ``contact_iou``), at the frame of the largest overlap: before and after the contact, the
@@ -34,7 +34,7 @@ __all__ = ["ReidConfig", "relink_tracks", "appearance_descriptors"]
 _I = BLAZEPOSE_NAMES.index
 _TORSO = [_I("left_shoulder"), _I("right_shoulder"), _I("right_hip"), _I("left_hip")]
 _THIGHS = [(_I("left_hip"), _I("left_knee")), (_I("right_hip"), _I("right_knee"))]
-_H_BINS, _S_BINS = 12, 4
+_H_BINS, _S_BINS, _V_BINS = 8, 4, 4
 
 
 class ReidConfig(BaseModel):
@@ -43,6 +43,7 @@ class ReidConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     enabled: bool = True
+    cut_at_contacts: bool = Field(True, description="cut tracks where they overlap another (else only join ends)")
     contact_iou: float = Field(0.15, ge=0, le=1, description="boxes overlapping this much cut both tracks")
     max_cost: float = Field(0.6, gt=0, description="refuse links costing more")
     motion_weight: float = Field(0.5, ge=0, description="per box diagonal of the predicted start position")
@@ -53,21 +54,22 @@ class ReidConfig(BaseModel):
 
 
 def _polygon_hist(hsv: np.ndarray, points: np.ndarray, thickness: int = 0) -> tuple[np.ndarray, int]:
-    """Hue-saturation histogram (flat, unnormalised) of the pixels inside a polygon (or along a
+    """Hue-saturation-value histogram (flat, unnormalised) of the pixels inside a polygon (or along a
     thick line when ``thickness`` > 0), and the pixel count."""
     H, W = hsv.shape[:2]
     x0, y0 = np.floor(points.min(0) - thickness).astype(int)
     x1, y1 = np.ceil(points.max(0) + thickness).astype(int) + 1
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
     if x1 - x0 < 2 or y1 - y0 < 2:
-        return np.zeros(_H_BINS * _S_BINS, np.float64), 0
+        return np.zeros(_H_BINS * _S_BINS * _V_BINS, np.float64), 0
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
     local = np.round(points - [x0, y0]).astype(np.int32)
     if thickness:
         cv2.line(mask, tuple(int(v) for v in local[0]), tuple(int(v) for v in local[1]), 1, thickness)
     else:
         cv2.fillConvexPoly(mask, local, 1)
-    hist = cv2.calcHist([np.ascontiguousarray(hsv[y0:y1, x0:x1])], [0, 1], mask, [_H_BINS, _S_BINS], [0, 180, 0, 256])
+    hist = cv2.calcHist([np.ascontiguousarray(hsv[y0:y1, x0:x1])], [0, 1, 2], mask, [_H_BINS, _S_BINS, _V_BINS],
+                        [0, 180, 0, 256, 0, 256])
     return hist.ravel().astype(np.float64), int(mask.sum())
 
 
@@ -87,7 +89,7 @@ def appearance_descriptors(frames, tracks: PersonTracks, config: ReidConfig | No
     config = config or ReidConfig()
     frames = as_frames(frames)
     P, T = tracks.observed.shape
-    D = 2 * _H_BINS * _S_BINS
+    D = 2 * _H_BINS * _S_BINS * _V_BINS
     out = np.full((P, T, D), np.nan, np.float32)
     for t in range(T):
         people = np.flatnonzero(tracks.observed[:, t])
@@ -172,7 +174,7 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
     if not config.enabled or P == 0:
         return tracks, stats
     desc = appearance_descriptors(frames, tracks, config)
-    cuts = _contact_cuts(tracks, config.contact_iou)
+    cuts = _contact_cuts(tracks, config.contact_iou) if config.cut_at_contacts else [[] for _ in range(P)]
     pieces = []  # (track, frames)
     for p in range(P):
         obs = np.flatnonzero(tracks.observed[p])

@@ -17,6 +17,7 @@ from scipy.optimize import linear_sum_assignment
 
 from .boxes import box_iou, keypoint_boxes
 from .detect import Detections
+from .landmarks import BLAZEPOSE_FLIP
 
 __all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "predicted_boxes", "drop_short_tracks"]
 
@@ -57,16 +58,24 @@ class PersonTracks:
         return self.observed | self.bridged
 
 
-def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight) -> np.ndarray:
-    """(A, B) cost between A predicted people and B detections."""
-    both = pred_ok[:, None] & det_ok[None]  # (A, B, K)
-    dist = np.linalg.norm(np.nan_to_num(pred_kp[:, None] - det_kp[None]), axis=-1)
-    n = both.sum(-1)
+def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight, mirror: bool = True) -> np.ndarray:
+    """(A, B) cost between A predicted people and B detections.
+
+    The keypoint term is the smaller of the detection as labelled and mirrored left-right
+    (33 BlazePose landmarks): the detector swaps left and right for runs of frames, which must
+    not end a track (:mod:`.orientation` repairs the labels afterwards).
+    """
     diag = np.hypot(pred_box[:, 2] - pred_box[:, 0], pred_box[:, 3] - pred_box[:, 1])
-    with np.errstate(all="ignore"):
-        mean = (dist * both).sum(-1) / n / np.maximum(diag, 1.0)[:, None]
-    cost = np.where(n >= 3, mean, _BIG) + iou_weight * (1 - box_iou(pred_box[:, None], det_box[None]))
-    return cost
+    means = []
+    flips = [None, BLAZEPOSE_FLIP] if mirror and det_kp.shape[-2] == len(BLAZEPOSE_FLIP) else [None]
+    for perm in flips:
+        kp, ok = (det_kp, det_ok) if perm is None else (det_kp[..., perm, :], det_ok[..., perm])
+        both = pred_ok[:, None] & ok[None]  # (A, B, K)
+        dist = np.linalg.norm(np.nan_to_num(pred_kp[:, None] - kp[None]), axis=-1)
+        n = both.sum(-1)
+        with np.errstate(all="ignore"):
+            means.append(np.where(n >= 3, (dist * both).sum(-1) / n / np.maximum(diag, 1.0)[:, None], _BIG))
+    return np.minimum.reduce(means) + iou_weight * (1 - box_iou(pred_box[:, None], det_box[None]))
 
 
 def _merge_duplicates(kp, ok, conf, boxes, threshold) -> list[int]:
@@ -112,7 +121,16 @@ def track_people(detections: Detections, config: TrackingConfig | None = None) -
             rows, cols = linear_sum_assignment(np.minimum(cost, _BIG))
             for r, c in zip(rows, cols):
                 if cost[r, c] <= config.max_cost:
-                    _update(live[r], t, valid[c], kp[valid[c]], ok[valid[c]], boxes[valid[c]])
+                    m_kp, m_ok = kp[valid[c]], ok[valid[c]]
+                    if len(m_kp) == len(BLAZEPOSE_FLIP):  # follow the labelling that matched (prediction only)
+                        as_is = _pair_cost(pred_kp[r:r + 1], pred_ok[r:r + 1], pred_box[r:r + 1], m_kp[None, :],
+                                           m_ok[None], boxes[valid[c]][None], 0.0, mirror=False)[0, 0]
+                        flipped = _pair_cost(pred_kp[r:r + 1], pred_ok[r:r + 1], pred_box[r:r + 1],
+                                             m_kp[None, BLAZEPOSE_FLIP], m_ok[None, BLAZEPOSE_FLIP],
+                                             boxes[valid[c]][None], 0.0, mirror=False)[0, 0]
+                        if flipped < as_is:
+                            m_kp, m_ok = m_kp[BLAZEPOSE_FLIP], m_ok[BLAZEPOSE_FLIP]
+                    _update(live[r], t, valid[c], m_kp, m_ok, boxes[valid[c]])
                     matched_det.add(valid[c])
         for m in valid:
             if m not in matched_det:

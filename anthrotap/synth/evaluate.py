@@ -149,8 +149,9 @@ def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min
     Returns
     -------
     dict: ``person_frames_in_view`` (scene people with at least ``min_in_view`` of their vertices
-    in the image), ``meshed_share`` (those with a matched mesh), ``identity_switches`` (a scene
-    person's matched track changes from one matched frame to the next), ``tracks_per_person``
+    in the image), ``meshed_share`` (those with a matched mesh), ``identity_switches`` (a recovered
+    track's matched scene person changes: the track jumps to someone else), ``track_changes`` (a
+    scene person's matched track changes: fragmentation and switches), ``tracks_per_person``
     (distinct tracks matched to each scene person in at least 3 frames), ``mirrored_share``
     (matched person-frames whose keypoints lie closer to the truth mirrored left-right than to the
     truth: limbs on the wrong side), ``false_tracks`` (recovered tracks never matched).
@@ -190,15 +191,18 @@ def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min
             direct = np.linalg.norm(kp_est[sel] - kp_gt[sel], axis=-1).mean()
             mirror = np.linalg.norm(kp_est[sel] - flipped[sel], axis=-1).mean()
             mirrored.append(bool(mirror < 0.5 * direct))
-    switches, per_person = 0, []
+    switches, fragments, per_person = 0, 0, []
     for g in range(Pg):
         seq = match[g][match[g] >= 0]
-        switches += int((seq[1:] != seq[:-1]).sum())
+        fragments += int((seq[1:] != seq[:-1]).sum())
         ids, counts = np.unique(seq, return_counts=True)
         per_person.append(int((counts >= 3).sum()))
+    for p in range(P):  # a track that moves from one scene person to another
+        seq = np.array([int(np.flatnonzero(match[:, t] == p)[0]) for t in range(T) if (match[:, t] == p).any()])
+        switches += int((seq[1:] != seq[:-1]).sum()) if len(seq) else 0
     n_view = int(in_view.sum())
     return {"person_frames_in_view": n_view,
             "meshed_share": float(((match >= 0) & in_view).sum() / n_view) if n_view else float("nan"),
-            "identity_switches": switches, "tracks_per_person": per_person,
+            "identity_switches": switches, "track_changes": fragments, "tracks_per_person": per_person,
             "mirrored_share": float(np.mean(mirrored)) if mirrored else float("nan"),
             "false_tracks": int(len(set(range(P)) - set(match[match >= 0].tolist())))}
