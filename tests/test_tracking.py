@@ -62,3 +62,60 @@ def test_box_iou_and_bridged_frames():
     np.testing.assert_array_equal(bridged_frames(obs, 2)[0], [0, 1, 1, 0, 0, 0, 0, 0, 0])
     kp = np.array([[[0, 0], [10, 20], [5, 5]]], np.float32)
     np.testing.assert_allclose(keypoint_boxes(kp, np.array([[1, 1, 0.1]]))[0], [0, 0, 10, 20])
+
+
+def _mirrored(xy):
+    from anthrotap.mesh.landmarks import BLAZEPOSE_FLIP
+
+    return xy[BLAZEPOSE_FLIP]
+
+
+def test_a_left_right_swap_of_the_detector_does_not_end_the_track():
+    """BlazePose relabels left/right for runs of frames; the person is the same (one track)."""
+    frames = []
+    for t in range(40):
+        xy = _person((100 + 4 * t, 200), height=160, seed=5)
+        frames.append([_mirrored(xy) if 12 <= t < 20 else xy])
+    tracks = track_people(_detections(frames), TrackingConfig(max_cost=0.5))
+    assert tracks.n_people == 1 and tracks.observed.all()
+    # the detections are stored as detected (the orientation step repairs the labels)
+    np.testing.assert_array_equal(tracks.keypoints[0, 15], frames[15][0])
+
+
+def test_box_overlap_is_intersection_over_the_smaller_box():
+    from anthrotap.mesh.boxes import box_overlap
+
+    assert box_overlap([0, 0, 10, 10], [2, 2, 6, 6]) == 1.0  # inside: a partial duplicate
+    assert box_overlap([0, 0, 10, 10], [5, 0, 15, 10]) == 0.5
+    assert box_overlap([0, 0, 1, 1], [np.nan] * 4) == 0.0
+
+
+def test_partial_tile_detection_of_a_found_person_is_a_duplicate():
+    """A person cut by a tile edge gives a smaller box inside the whole one (IoU small, but a
+    duplicate); a person elsewhere is new."""
+    from anthrotap.mesh.detect import _new_people
+
+    whole = _person((200, 200), height=200, seed=1)
+    part = whole.copy()
+    part[:, 1] = np.clip(part[:, 1], 100, 160)  # the top third only
+    other = _person((500, 200), height=200, seed=2)
+    c = np.ones(33, np.float32)
+    w = np.zeros((33, 3), np.float32)
+    found = _new_people([(whole, c, w)], [(part, c, w), (other, c, w)])
+    assert len(found) == 1 and np.array_equal(found[0][0], other)
+
+
+def test_tile_levels_cover_the_frame_with_smaller_windows():
+    from anthrotap.mesh.detect import _tile_windows
+
+    level1 = _tile_windows(360, 640, 1)
+    assert [side for *_, side in level1] == [360] * 3
+    both = _tile_windows(360, 640, 2)
+    small = [w for w in both if w[2] == 180]
+    assert len(both) == len(level1) + len(small) and len(small) >= 8
+    covered = np.zeros((360, 640), bool)
+    for left, top, side in small:
+        assert 0 <= left and left + side <= 640 and 0 <= top and top + side <= 360
+        covered[top:top + side, left:left + side] = True
+    assert covered.all()
+    assert _tile_windows(400, 400, 1) == []  # a square frame: the full-frame pass covers it

@@ -11,10 +11,14 @@ where two people overlap it may follow the wrong one, and a person who leaves an
    identities are open again. The pieces are tracklets.
 3. **Re-link** tracklet ends to later tracklet starts by one assignment (Hungarian): cost =
    Bhattacharyya distance of the mean appearances (end of one, start of the other) + motion
-   (distance of the predicted box centre to the start box, in box diagonals) for gaps up to
-   ``motion_frames``; links above ``max_cost`` are refused. A person who comes back far away
-   after a long gap costs appearance alone plus ``reentry_cost``. Two tracklets that overlap in
-   time are never linked.
+   (distance of the predicted box centre to the start box, in box diagonals, for gaps up to
+   ``motion_frames``), the motion term capped at ``reentry_cost`` (what a link past
+   ``motion_frames`` pays): a person may come back anywhere, so far from the prediction only
+   appearance can justify a link. Links above ``max_cost`` are refused. Two tracklets that
+   overlap in time are never linked.
+4. **Swap frames** inside each contact episode: where two tracks are both observed and each
+   frame's appearance matches the other track's better (by ``swap_margin``), the two
+   observations change tracks (the cut frame itself may hold either person).
 
 The result has the same fields as the input tracks, ordered by first frame.
 """
@@ -50,6 +54,7 @@ class ReidConfig(BaseModel):
     motion_frames: int = Field(30, ge=0, description="gaps up to this long are also judged by motion")
     reentry_cost: float = Field(0.15, ge=0, description="added to links past motion_frames (appearance alone)")
     min_confidence: float = Field(0.5, ge=0, le=1, description="landmarks outlining the torso must be this sure")
+    swap_margin: float = Field(0.1, ge=0, description="appearance gain needed to swap two tracks' observations")
     min_torso_px: float = Field(6.0, ge=1, description="torsos smaller than this (px) give no appearance")
 
 
@@ -207,12 +212,13 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
                 appearance = float(np.sqrt(max(0.0, 1.0 - float(ends[i] @ starts[j]))))
             else:
                 appearance = 0.5  # unknown: only motion can justify the link
+            # motion counts up to the re-entry cost: a person may come back anywhere
+            movement = config.reentry_cost
             if gap <= config.motion_frames:
                 predicted = centre(b_end) + vel * gap
                 motion = np.linalg.norm(centre(boxes[q, b[0]]) - predicted) / diag
-                c = appearance + config.motion_weight * min(motion, 4.0)
-            else:
-                c = appearance + config.reentry_cost
+                movement = min(config.motion_weight * motion, config.reentry_cost)
+            c = appearance + movement
             cost[i, j] = c
     # a piece already continued by its own track (no contact cut) prefers that continuation only
     # through the costs: every link, old or new, competes in one assignment
@@ -252,4 +258,33 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
         joined += int(sum(a != b for a, b in zip(owners[:-1], owners[1:])))
     stats["tracks_out"] = Pn
     stats["joined_across_tracks"] = joined
-    return PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap)), stats
+    out = PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap))
+    stats["swapped_frames"] = _swap_contact_frames(frames, out, config) if config.cut_at_contacts else 0
+    return out, stats
+
+
+def _swap_contact_frames(frames, tracks: PersonTracks, config: ReidConfig) -> int:
+    """Exchange two tracks' observations in contact frames where each fits the other better (in place)."""
+    desc = appearance_descriptors(frames, tracks, config)
+    P = tracks.n_people
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
+    means = [_mean_desc(desc[p], np.flatnonzero(tracks.observed[p])) for p in range(P)]
+    dist = lambda d, m: float(np.sqrt(max(0.0, 1.0 - float(d @ m))))
+    swapped = 0
+    for p in range(P):
+        for q in range(p + 1, P):
+            if means[p] is None or means[q] is None:
+                continue
+            both = tracks.observed[p] & tracks.observed[q]
+            touching = both & (box_iou(boxes[p], boxes[q]) > config.contact_iou)
+            for t in np.flatnonzero(touching):
+                dp, dq = desc[p, t], desc[q, t]
+                if not (np.isfinite(dp).all() and np.isfinite(dq).all()):
+                    continue
+                stay = dist(dp, means[p]) + dist(dq, means[q])
+                swap = dist(dp, means[q]) + dist(dq, means[p])
+                if swap < stay - config.swap_margin:
+                    for arr in (tracks.keypoints, tracks.confidence, tracks.world):
+                        arr[[p, q], t] = arr[[q, p], t]
+                    swapped += 1
+    return swapped

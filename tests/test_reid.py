@@ -1,0 +1,118 @@
+"""Cut-and-relink of person tracks by appearance, on drawn frames with known identities."""
+
+import cv2
+import numpy as np
+
+from anthrotap.mesh.landmarks import BLAZEPOSE_NAMES
+from anthrotap.mesh.reid import ReidConfig, appearance_descriptors, relink_tracks
+from anthrotap.mesh.track import PersonTracks, bridged_frames
+
+I = BLAZEPOSE_NAMES.index
+H, W, T = 240, 480, 40
+COLOURS = {"red": ((200, 40, 40), (40, 40, 120)), "green": ((40, 180, 60), (150, 120, 40))}
+
+
+def _skeleton(cx, cy=120.0, h=120.0):
+    """33 landmarks of an upright person centred at (cx, cy), height h."""
+    kp = np.tile(np.float32([cx, cy - 0.45 * h]), (33, 1))  # face points at the head
+    for side, dx in (("left", 0.12), ("right", -0.12)):
+        kp[I(f"{side}_shoulder")] = (cx + dx * h, cy - 0.3 * h)
+        kp[I(f"{side}_elbow")] = (cx + 1.5 * dx * h, cy - 0.1 * h)
+        kp[I(f"{side}_wrist")] = (cx + 1.6 * dx * h, cy + 0.05 * h)
+        kp[I(f"{side}_hip")] = (cx + 0.7 * dx * h, cy + 0.05 * h)
+        kp[I(f"{side}_knee")] = (cx + 0.7 * dx * h, cy + 0.28 * h)
+        for part in ("ankle", "heel", "foot_index"):
+            kp[I(f"{side}_{part}")] = (cx + 0.7 * dx * h, cy + 0.5 * h)
+    return kp
+
+
+def _draw(frame, kp, colour):
+    shirt, trousers = COLOURS[colour]
+    torso = kp[[I("left_shoulder"), I("right_shoulder"), I("right_hip"), I("left_hip")]].astype(np.int32)
+    cv2.fillConvexPoly(frame, torso, shirt)
+    for side in ("left", "right"):
+        a, b = kp[I(f"{side}_hip")], kp[I(f"{side}_ankle")]
+        cv2.line(frame, tuple(int(v) for v in a), tuple(int(v) for v in b), trousers, 10)
+
+
+def _scene(paths):
+    """paths: {colour: (T,) x centre or NaN (absent)} -> frames, true per-frame landmarks."""
+    frames = np.full((T, H, W, 3), 128, np.uint8)
+    kps = {}
+    for colour, xs in paths.items():
+        kps[colour] = np.full((T, 33, 2), np.nan, np.float32)
+        for t, x in enumerate(xs):
+            if np.isfinite(x):
+                kps[colour][t] = _skeleton(x)
+    for t in range(T):  # draw the further-right person first, the other on top
+        for colour in sorted(paths, key=lambda c: -np.nan_to_num(paths[c][t], nan=-1e9)):
+            if np.isfinite(paths[colour][t]):
+                _draw(frames[t], kps[colour][t], colour)
+    return frames, kps
+
+
+def _tracks(pieces):
+    """pieces: list of tracks, each a list of (frames, (n, 33, 2) keypoints)."""
+    P = len(pieces)
+    kp = np.full((P, T, 33, 2), np.nan, np.float32)
+    for p, parts in enumerate(pieces):
+        for frames, xy in parts:
+            kp[p, frames] = xy
+    observed = np.isfinite(kp).all((-1, -2))
+    conf = np.where(observed[..., None], 1.0, 0.0).astype(np.float32) * np.ones(33, np.float32)
+    return PersonTracks(kp, conf, np.zeros((P, T, 33, 3), np.float32), observed, bridged_frames(observed, 15))
+
+
+def _owner(tracks, truth):
+    """(P, T) colour index whose landmarks each track holds, -1 where not observed."""
+    names = sorted(truth)
+    out = np.full(tracks.observed.shape, -1)
+    for p in range(tracks.n_people):
+        for t in np.flatnonzero(tracks.observed[p]):
+            d = [np.nanmean(np.abs(tracks.keypoints[p, t] - truth[n][t])) if np.isfinite(truth[n][t]).all() else np.inf
+                 for n in names]
+            out[p, t] = int(np.argmin(d))
+    return out
+
+
+def test_appearance_tells_the_two_people_apart():
+    xs = {"red": np.linspace(80, 200, T), "green": np.linspace(400, 280, T)}
+    frames, truth = _scene(xs)
+    tracks = _tracks([[(np.arange(T), truth["red"])], [(np.arange(T), truth["green"])]])
+    d = appearance_descriptors(frames, tracks)
+    same = float(np.mean(d[0, :-1] * d[0, 1:], axis=0).sum())
+    other = float(np.mean(d[0] * d[1], axis=0).sum())
+    assert same > 0.95 and other < 0.5
+
+
+def test_identities_swapped_at_a_crossing_are_put_back():
+    xs = {"red": np.linspace(100, 380, T), "green": np.linspace(380, 100, T)}
+    frames, truth = _scene(xs)
+    before, after = np.arange(0, 20), np.arange(20, T)  # the tracker swapped them at frame 20
+    tracks = _tracks([[(before, truth["red"][before]), (after, truth["green"][after])],
+                      [(before, truth["green"][before]), (after, truth["red"][after])]])
+    assert (_owner(tracks, truth)[0] == [1] * 20 + [0] * 20).all()  # track 0: red (1) then green (0)
+    fixed, stats = relink_tracks(frames, tracks)
+    owner = _owner(fixed, truth)
+    for p in range(fixed.n_people):
+        seen = owner[p][owner[p] >= 0]
+        assert len(set(seen.tolist())) == 1  # each track now holds one person
+    assert fixed.observed.sum() == tracks.observed.sum() and stats["joined_across_tracks"] >= 2
+    off, _ = relink_tracks(frames, tracks, ReidConfig(enabled=False))
+    assert (_owner(off, truth) == _owner(tracks, truth)).all()
+
+
+def test_a_person_who_leaves_and_returns_keeps_one_track():
+    red = np.linspace(60, 200, T)
+    red[12:28] = np.nan  # out of view (e.g. behind the camera) for 16 frames
+    red[28:] = np.linspace(420, 380, T - 28)  # back on the other side
+    xs = {"red": red, "green": np.full(T, 250.0)}
+    frames, truth = _scene(xs)
+    first, second = np.arange(0, 12), np.arange(28, T)
+    tracks = _tracks([[(first, truth["red"][first])], [(np.arange(T), truth["green"])],
+                      [(second, truth["red"][second])]])
+    fixed, stats = relink_tracks(frames, tracks)
+    assert fixed.n_people == 2
+    owner = _owner(fixed, truth)
+    red_tracks = {p for p in range(2) if (owner[p] == 1).any()}  # colours sorted: green 0, red 1
+    assert len(red_tracks) == 1 and (owner[red_tracks.pop()] >= 0).sum() == 24
