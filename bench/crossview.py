@@ -65,9 +65,11 @@ def ensure_data() -> Path:
     return DEMO
 
 
-def annotate_views(max_side: int, frames: int, mesh_settings: dict | None = None) -> dict:
+def annotate_views(max_side: int, frames: int, mesh_settings: dict | None = None,
+                   filter_settings: dict | None = None) -> dict:
     """Step 1: each view through the pipeline alone. Returns arrays per view (saved with np.savez)."""
     from anthrotap.body import load_body_model
+    from anthrotap.filtering import FilterParams
     from anthrotap.flow import compute_flows
     from anthrotap.pipeline import TrackConfig, annotate_meshes, sample_track_vertices
     from anthrotap.video import DecodeConfig, read_frames
@@ -90,7 +92,7 @@ def annotate_views(max_side: int, frames: int, mesh_settings: dict | None = None
         meshes = recover_meshes(video, fps, MeshRecoveryConfig(**(mesh_settings or {})), body=body)
         t_mesh = time.perf_counter() - t0
         ann = annotate_meshes(meshes.vertices, meshes.tracked, meshes.faces, meshes.intrinsics, ids,
-                              flows=compute_flows(video))
+                              flows=compute_flows(video), filtering=FilterParams(**(filter_settings or {})))
         P, T = meshes.tracked.shape
         kp = np.full((P, T, km.n_keypoints, 3), np.nan, np.float32)
         for p in range(P):
@@ -314,12 +316,13 @@ def main() -> None:
     parser.add_argument("--views", type=Path, help="score views saved by --annotate-only")
     parser.add_argument("--mesh-settings", type=json.loads, default={},
                         help='MeshRecoveryConfig fields as JSON, e.g. \'{"reid": {"enabled": false}}\'')
+    parser.add_argument("--filter-settings", type=json.loads, default={}, help="FilterParams fields as JSON")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     if args.views:
         views = dict(np.load(args.views))
     else:
-        views = annotate_views(args.max_side, args.frames, args.mesh_settings)
+        views = annotate_views(args.max_side, args.frames, args.mesh_settings, args.filter_settings)
         if args.annotate_only:
             np.savez_compressed(args.annotate_only, **views)
             return

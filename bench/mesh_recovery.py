@@ -109,22 +109,48 @@ def real_clip(out: Path):
 
 
 def speed(body, repeats: int):
-    """Medians over repeats: detection frames/s on the real clip at 640x360 (with and without tile
-    search) and fitting person-frames/s on exact keypoints of a 2-person, 120-frame scene."""
+    """Medians over repeats on the real clip (120 frames, 640x360): seconds of each sub-step of
+    the default mesh recovery (detection with one and two tile levels, tracking, crop re-runs,
+    re-linking, left/right repair, fitting) and person-frames/s end to end; plus fitting
+    person-frames/s on exact keypoints of a 2-person, 120-frame scene."""
     from anthrotap.mesh.detect import DetectionConfig
     from anthrotap.mesh.fit import FitConfig
-    from anthrotap.mesh.landmarks import FIT_NAMES
+    from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT, FIT_NAMES
+    from anthrotap.mesh.orientation import repair_left_right
+    from anthrotap.mesh.recall import recover_missed
+    from anthrotap.mesh.reid import relink_tracks
+    from anthrotap.mesh.track import TrackingConfig, drop_short_tracks, track_people
+    from anthrotap.camera import Intrinsics
     from anthrotap.video import read_frames
 
     frames, fps = read_frames(ROOT / "data" / "samples" / "sports2d_demo.mp4", DecodeConfig(max_side=640, max_frames=120))
-    out = {}
-    for label, cfg in (("detection_fps_tiles_every_4", DetectionConfig()), ("detection_fps_no_tiles", DetectionConfig(tile_every=0))):
-        runs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            detect_people(frames, fps, cfg)
-            runs.append(len(frames) / (time.perf_counter() - t0))
-        out[label] = float(np.median(runs))
+    K = Intrinsics.default(frames.shape[2], frames.shape[1])
+    steps: dict[str, list] = {}
+
+    def timed(name, fn, *a, **kw):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        steps.setdefault(name, []).append(time.perf_counter() - t0)
+        return out
+
+    person_frames = []
+    for _ in range(repeats):
+        timed("detection, 1 tile level", detect_people, frames, fps, DetectionConfig(tile_levels=1))
+        det = timed("detection, 2 tile levels (default)", detect_people, frames, fps, DetectionConfig())
+        tracks = timed("tracking", track_people, det, TrackingConfig(min_track_frames=2))
+        tracks, _ = timed("crop re-runs", recover_missed, frames, tracks)
+        tracks, _ = timed("re-linking", relink_tracks, frames, tracks)
+        tracks = drop_short_tracks(tracks, 10)
+        tracks, _ = timed("left/right repair", repair_left_right, tracks)
+        sel = BLAZEPOSE_TO_FIT
+        timed("fitting", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
+              tracks.observed, tracks.span, K, body)
+        person_frames.append(int(tracks.observed.sum()))
+    out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames),
+           "person_frames": int(np.median(person_frames))}
+    total = sum(v for k, v in out["seconds"].items() if k != "detection, 1 tile level")
+    out["seconds_total_default"] = total
+    out["person_frames_per_s_end_to_end"] = out["person_frames"] / total
     scene = generate_scene(SceneConfig(n_people=2, n_frames=120, seed=2), body)
     km = KeypointModel(body)
     k3 = np.stack([km.from_vertices(scene.vertices[p]) for p in range(2)])
@@ -137,7 +163,7 @@ def speed(body, repeats: int):
         t0 = time.perf_counter()
         fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body, FitConfig())
         runs.append(240 / (time.perf_counter() - t0))
-    out["fit_person_frames_per_s"] = float(np.median(runs))
+    out["fit_person_frames_per_s_exact_keypoints"] = float(np.median(runs))
     return out
 
 
@@ -170,7 +196,7 @@ def main():
         print("Sports2D demo clip (640x360):", json.dumps(report["real"], indent=1))
     if "speed" in args.part:
         report["speed"] = speed(body, args.repeats)
-        print(f"speed (medians of {args.repeats}; targets: detection >= 15 frames/s, fitting >= 10 person-frames/s):",
+        print(f"speed (medians of {args.repeats}, warm process, Sports2D clip 120 frames at 640x360):",
               json.dumps(report["speed"], indent=1))
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))

@@ -72,7 +72,8 @@ EXECUTION_ONLY = {
 #: Settings a backend does not read: out of the key while that backend is selected.
 _NOT_FIT = ("mesh_recovery.precomputed_path", "mesh_recovery.smpl_model_path", "mesh_recovery.oracle")
 _FIT_ONLY = ("mesh_recovery.detection", "mesh_recovery.tracking", "mesh_recovery.reid", "mesh_recovery.recall",
-             "mesh_recovery.orientation", "mesh_recovery.fitting", "mesh_recovery.bridge_gaps")
+             "mesh_recovery.orientation", "mesh_recovery.silhouette", "mesh_recovery.fitting",
+             "mesh_recovery.bridge_gaps")
 UNUSED_BY_BACKEND = {
     ("mesh_recovery.backend", "fit"): _NOT_FIT,
     ("mesh_recovery.backend", "precomputed"): _FIT_ONLY + ("mesh_recovery.oracle",),

@@ -168,3 +168,21 @@ def test_params_are_validated():
         FilterParams(tau_ratio=2.0)
     with pytest.raises(ValueError, match="extra"):
         FilterParams(tau=1.0)
+
+
+def test_invalid_needs_reliable_keeps_transitions_the_flow_cannot_judge():
+    """A mesh step that disagrees with a flow that fails its forward-backward check: the
+    paper's rule drops it, ``invalid_needs_reliable`` keeps it (c = 0 there)."""
+    T = 8
+    fwd, bwd = uniform_flows(T)
+    bwd[4] = 0.0  # pair 4: the backward flow does not return -> c = 0 everywhere in that pair
+    track = moving_track(T)
+    track[5:] += (3.0, 0.0)  # the mesh jumps between frames 4 and 5
+    paper = run(track[None], fwd, bwd)
+    assert paper.erroneous[0, 4] and not paper.reliable[0, 4]
+    assert paper.keep[0] and not paper.valid_transition[0, 4]
+    lenient = run(track[None], fwd, bwd, invalid_needs_reliable=True)
+    assert lenient.keep[0] and lenient.valid_transition[0].all()
+    label = training_visibility(lenient, np.ones((1, T), bool), np.ones((1, T), bool))
+    assert label.all()
+    assert not training_visibility(paper, np.ones((1, T), bool), np.ones((1, T), bool))[0, 4:6].any()

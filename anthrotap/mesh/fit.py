@@ -23,9 +23,11 @@ import math
 import warnings
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import roma
 import torch
+import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
 from .._checks import as_array
@@ -121,7 +123,8 @@ def _initial_pose(kp2d, conf, world, ok, rest_kp, K: Intrinsics, min_conf):
 
 
 def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrinsics,
-               body: BodyModel | None = None, config: FitConfig | None = None) -> BodyFit:
+               body: BodyModel | None = None, config: FitConfig | None = None, silhouettes=None,
+               silhouette_config=None) -> BodyFit:
     """Fit the body model to every person track.
 
     Parameters
@@ -132,6 +135,9 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
     observed : (P, T) bool frames with a detection
     span : (P, T) bool frames to fit (observed plus bridged gaps)
     intrinsics : camera of the frames the keypoints are in
+    silhouettes : :class:`~anthrotap.mesh.silhouette.Silhouettes` of the tracks (optional): the
+        projected mesh is pulled into each mask and the mask onto the mesh (whole-track fit)
+    silhouette_config : :class:`~anthrotap.mesh.silhouette.SilhouetteConfig` (weight, vertices)
 
     Returns
     -------
@@ -146,6 +152,13 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
     observed = as_array(observed, "observed", "P,T", dims={"P": P, "T": T}, dtype=bool)
     span = as_array(span, "span", "P,T", dims={"P": P, "T": T}, dtype=bool) | observed
     model = KeypointModel(body)
+    sil = None
+    if silhouettes is not None and silhouettes.ok.any() and (silhouette_config is None or silhouette_config.enabled):
+        from .silhouette import SilhouetteConfig
+
+        sil_cfg = silhouette_config or SilhouetteConfig()
+        ids = _silhouette_vertices(body, sil_cfg.vertices)
+        sil = (silhouettes, sil_cfg, KeypointModel.for_vertices(body, ids))
     J = body.n_bones
     out = BodyFit(np.zeros((P, T, J, 3), np.float32), np.full((P, 6), 0.5, np.float32),
                   np.zeros((P, T, 3), np.float32), np.zeros((P, T, 3), np.float32), np.zeros((P, T), bool),
@@ -153,11 +166,63 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
     for start in range(0, P, config.batch_people):
         people = list(range(start, min(P, start + config.batch_people)))
         if span[people].any():
-            _fit_batch(out, people, kp, conf, wl, observed, span, intrinsics, body, model, config)
+            _fit_batch(out, people, kp, conf, wl, observed, span, intrinsics, body, model, config, sil)
     return out
 
 
-def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics, body, model, config: FitConfig):
+def _silhouette_vertices(body, n: int) -> np.ndarray:
+    from ..body import farthest_point_sampling
+
+    return np.asarray(farthest_point_sampling(body.rest_vertices, n), np.int64)
+
+
+def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
+    """Per fitted row with a mask: the outside-distance map (torch (n, 1, S, S), frame px), the
+    crop square (n, 3: left, top, size), mask points (n, M, 2) frame px, their validity (n, M),
+    and the row indices. None when no row has a mask."""
+    silhouettes, cfg, vmodel = sil
+    rows = np.flatnonzero(silhouettes.ok[rp, rt])
+    if not len(rows):
+        return None
+    S = silhouettes.mask.shape[-1]
+    rng = np.random.default_rng(0)
+    dts, squares, pts, valid = [], [], [], []
+    for i in rows:
+        m = silhouettes.mask[rp[i], rt[i]]
+        x0, y0, x1, _ = silhouettes.box[rp[i], rt[i]]
+        size = float(x1 - x0)
+        inside = m >= 0.5
+        dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 3) * (size / S)
+        dts.append(dt)
+        squares.append((x0, y0, size))
+        yx = np.argwhere(inside)
+        pick = yx[rng.choice(len(yx), min(cfg.mask_points, len(yx)), replace=False)] if len(yx) else np.zeros((0, 2))
+        xy = np.stack([x0 + (pick[:, 1] + 0.5) * size / S - 0.5, y0 + (pick[:, 0] + 0.5) * size / S - 0.5], -1)
+        full = np.zeros((cfg.mask_points, 2)); ok = np.zeros(cfg.mask_points, bool)
+        full[:len(xy)], ok[:len(xy)] = xy, True
+        pts.append(full); valid.append(ok)
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
+    return (t(np.stack(dts))[:, None], t(squares), t(np.stack(pts)), t(np.stack(valid)), torch.as_tensor(rows),
+            t(height[rows]), vmodel, cfg)
+
+
+def _silhouette_loss(terms, pose_full, coeffs_v, rbp, transl, R, Kt, huber: float) -> torch.Tensor:
+    """Silhouette loss summed over the rows with masks (per cent of the box height, Huber)."""
+    dt, squares, pts, valid, rows, h, vmodel, cfg = terms
+    verts = vmodel.keypoints(pose_full[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
+    z = verts[..., 2].clamp(min=1e-3)
+    xy = torch.stack([Kt[0] * verts[..., 0] / z + Kt[2], Kt[1] * verts[..., 1] / z + Kt[3]], -1)  # (n, Vs, 2)
+    grid = (xy - squares[:, None, :2] + 0.5) / squares[:, None, 2:3] * 2 - 1
+    outside = F.grid_sample(dt, grid[:, None], mode="bilinear", padding_mode="border", align_corners=False)[:, 0, 0]
+    out_term = _huber(outside / h[:, None] * 100, huber).mean(-1)
+    d = torch.cdist(pts, xy)  # (n, M, Vs)
+    cover = _huber(d.min(-1).values / h[:, None] * 100, huber)
+    cover_term = (cover * valid).sum(-1) / valid.sum(-1).clamp(min=1)
+    return 10.0 * cfg.weight * (out_term + cover_term).sum()
+
+
+def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics, body, model, config: FitConfig,
+               sil=None):
     torch.manual_seed(0)
     J = body.n_bones
     bones = [body.bone_index(b) for b in POSE_STD]
@@ -247,19 +312,28 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(config.iterations, 1), eta_min=config.learning_rate * 0.05)
     triples = _consecutive_triples(rp, rt)
     track_t = torch.as_tensor(track)
+    sil_terms = _silhouette_terms(sil, rp, rt, height, config) if sil is not None else None
+    coeffs_v = rbp_v = None
     all_rows = np.arange(B)
     for it in range(config.iterations):
         opt.zero_grad()
         if it <= config.shape_iterations or not config.fit_shape:
             phen = torch.sigmoid(shape_logit)
             coeffs, rbp = model.shape_coefficients(phen)
+            if sil_terms is not None:
+                coeffs_v = sil_terms[6].shape_coefficients(phen)[0]
             if it == config.shape_iterations:  # shape frozen from here on: no more rest-model gradients
                 shape_logit.requires_grad_(False)
                 phen, coeffs, rbp = phen.detach(), coeffs.detach(), rbp.detach()
+                coeffs_v = coeffs_v.detach() if coeffs_v is not None else None
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
         loss = data_loss(kp3, all_rows).sum()
+        if sil_terms is not None:
+            srows = sil_terms[4]
+            loss = loss + _silhouette_loss(sil_terms, _full_pose(pose, bones, J), coeffs_v[track_t[srows]],
+                                           rbp[track_t[srows]], transl, R, Kt, config.huber_2d)
         loss = loss + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum()
         loss = loss + config.weight_shape_prior * (((phen - 0.5) / 0.25) ** 2).sum()
         if len(triples):

@@ -26,14 +26,18 @@ class KeypointModel:
         :data:`anthrotap.mesh.landmarks.FIT_NAMES`)
     """
 
-    def __init__(self, body: BodyModel, names=FIT_NAMES):
+    def __init__(self, body: BodyModel, names=FIT_NAMES, weights=None):
         import anny
 
         self.body = body
-        self.names = tuple(names)
         model = body.anny
-        regressor = anny.KeypointsRegressor.coco(model, labels=list(self.names))
-        weights = regressor.regression_weights.to(torch.float32)  # (K, V) dense
+        if weights is None:
+            self.names = tuple(names)
+            regressor = anny.KeypointsRegressor.coco(model, labels=list(self.names))
+            weights = regressor.regression_weights.to(torch.float32)  # (K, V) dense
+        else:  # any fixed linear combinations of vertices, e.g. one-hot rows: a vertex subset
+            weights = torch.as_tensor(np.asarray(weights, np.float32))
+            self.names = tuple(f"point{k}" for k in range(weights.shape[0]))
         self.support = (weights.abs().sum(0) > 0).nonzero().squeeze(1)  # regressed vertices
         # skinning of the support vertices as a list of (vertex, bone, weight) entries (a few bones each)
         bone_idx = model.vertex_bone_indices[self.support]  # (Vs, slots)
@@ -45,6 +49,14 @@ class KeypointModel:
         self._n_bones = body.n_bones
         self._regressor_weights = weights
         self._to_camera = torch.tensor(ANNY_TO_CAMERA, dtype=torch.float32)
+
+    @classmethod
+    def for_vertices(cls, body: BodyModel, vertex_ids) -> "KeypointModel":
+        """The same fast path for a subset of mesh vertices (camera-frame positions, (B, len(ids), 3))."""
+        ids = np.asarray(vertex_ids, np.int64)
+        weights = np.zeros((len(ids), body.n_vertices), np.float32)
+        weights[np.arange(len(ids)), ids] = 1.0
+        return cls(body, weights=weights)
 
     @property
     def n_keypoints(self) -> int:

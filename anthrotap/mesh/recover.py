@@ -31,6 +31,7 @@ from .orientation import OrientationConfig, repair_left_right
 from .posed_vertices import PosedVertices, vertex_windows
 from .recall import RecallConfig, recover_missed
 from .reid import ReidConfig, relink_tracks
+from .silhouette import SilhouetteConfig, person_silhouettes
 from ..synth.oracle import OracleConfig
 from .track import PersonTracks, TrackingConfig, drop_short_tracks, track_people
 
@@ -49,6 +50,7 @@ class MeshRecoveryConfig(BaseModel):
     reid: ReidConfig = ReidConfig()
     recall: RecallConfig = RecallConfig()
     orientation: OrientationConfig = OrientationConfig()
+    silhouette: SilhouetteConfig = SilhouetteConfig()
     fitting: FitConfig = FitConfig()
     bridge_gaps: bool = Field(True, description="frames inside bridged gaps get the smoothed mesh and count as tracked")
     precomputed_path: Path | None = Field(None, description="schema .npz for the precomputed backend")
@@ -212,11 +214,14 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     tracks, reid_stats = relink_tracks(frames, tracks, config.reid, config.recall.max_gap)
     tracks = drop_short_tracks(tracks, config.tracking.min_track_frames)
     tracks, orientation_stats = repair_left_right(tracks, config.orientation)
+    silhouettes = person_silhouettes(frames, tracks, config.detection, config.silhouette) if config.silhouette.enabled else None
     sel = BLAZEPOSE_TO_FIT
     fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
-                     tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body, config.fitting)
+                     tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body, config.fitting,
+                     silhouettes, config.silhouette)
     stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats, "orientation": orientation_stats,
-             "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum())}
+             "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),
+             "silhouette_frames": int(silhouettes.ok.sum()) if silhouettes is not None else 0}
     return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
 
 

@@ -1,0 +1,102 @@
+"""Person silhouettes for the fit: BlazePose's segmentation mask of each tracked person.
+
+The landmark model also outputs a person segmentation mask. For every observed frame of a track
+that touches no other track (box IoU <= ``max_contact_iou``: where people overlap, a mask may
+hold both, and the parts of a person hidden behind another are outside their mask), the square
+crop around the person is re-run with masks on; the result is kept when its landmarks' box
+overlaps the track's (IoU >= ``min_iou``). Masks are stored at ``side`` x ``side`` over the crop
+square (its box in frame pixels beside it). :mod:`.fit` pulls the projected mesh into the mask
+and the mask onto the mesh.
+"""
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .._checks import as_frames
+from .boxes import box_iou, keypoint_boxes
+from .detect import DetectionConfig, _mp_image, _people
+from .pose_bundle import ensure_pose_bundle
+from .track import PersonTracks
+
+__all__ = ["SilhouetteConfig", "Silhouettes", "person_silhouettes"]
+
+
+class SilhouetteConfig(BaseModel):
+    """Silhouette term settings (masks and their weight in the fit)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    enabled: bool = True
+    weight: float = Field(5.0, ge=0, description="weight of the silhouette terms (1: about 10 keypoints' 2D term)")
+    side: int = Field(64, ge=16, le=256, description="masks are stored at this size over the crop square")
+    crop_scale: float = Field(1.3, ge=1.0, description="crop side / person box side")
+    min_iou: float = Field(0.3, ge=0, le=1)
+    max_contact_iou: float = Field(0.05, ge=0, le=1, description="frames overlapping another track more get no mask")
+    vertices: int = Field(128, ge=8, description="mesh vertices projected into the mask (farthest-point sampled)")
+    mask_points: int = Field(48, ge=4, description="mask pixels pulled onto the mesh per frame")
+
+
+class Silhouettes:
+    """Masks of P tracks over T frames: ``mask`` (P, T, S, S) float32 in [0, 1], ``box`` (P, T, 4)
+    frame pixels of the crop square (x0, y0, x1, y1), ``ok`` (P, T) bool."""
+
+    def __init__(self, mask, box, ok):
+        self.mask, self.box, self.ok = mask, box, ok
+
+
+def _landmarker():
+    from mediapipe.tasks.python import BaseOptions, vision
+
+    options = vision.PoseLandmarkerOptions(base_options=BaseOptions(model_asset_path=str(ensure_pose_bundle())),
+                                           running_mode=vision.RunningMode.IMAGE, num_poses=1,
+                                           output_segmentation_masks=True)
+    return vision.PoseLandmarker.create_from_options(options)
+
+
+def person_silhouettes(frames, tracks: PersonTracks, detection: DetectionConfig | None = None,
+                       config: SilhouetteConfig | None = None) -> Silhouettes:
+    """Segmentation masks of every observed, uncontacted person-frame (see the module docs)."""
+    config = config or SilhouetteConfig()
+    detection = detection or DetectionConfig()
+    frames = as_frames(frames)
+    P, T = tracks.observed.shape
+    S = config.side
+    out = Silhouettes(np.zeros((P, T, S, S), np.float32), np.full((P, T, 4), np.nan, np.float32), np.zeros((P, T), bool))
+    if not config.enabled or P == 0:
+        return out
+    _, H, W, _ = frames.shape
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
+    with _landmarker() as landmarker:
+        for t in range(T):
+            people = np.flatnonzero(tracks.observed[:, t] & np.isfinite(boxes[:, t]).all(-1))
+            if not len(people):
+                continue
+            frame = None
+            for p in people:
+                others = [q for q in people if q != p]
+                if others and (box_iou(boxes[others, t], boxes[p, t][None]) > config.max_contact_iou).any():
+                    continue
+                x0, y0, x1, y1 = boxes[p, t]
+                size = int(round(max(x1 - x0, y1 - y0, 8.0) * config.crop_scale))
+                left, top = int(round((x0 + x1 - size) / 2)), int(round((y0 + y1 - size) / 2))
+                sx0, sy0, sx1, sy1 = max(left, 0), max(top, 0), min(left + size, W), min(top + size, H)
+                if sx1 <= sx0 or sy1 <= sy0:
+                    continue
+                if frame is None:
+                    frame = np.asarray(frames[t])
+                crop = np.zeros((size, size, 3), np.uint8)
+                crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = frame[sy0:sy1, sx0:sx1]
+                side = detection.crop_side
+                crop = cv2.resize(crop, (side, side), interpolation=cv2.INTER_AREA if size > side else cv2.INTER_LINEAR)
+                result = landmarker.detect(_mp_image(crop))
+                found = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
+                if not found or not result.segmentation_masks:
+                    continue
+                if box_iou(keypoint_boxes(found[0][0], found[0][1]), boxes[p, t]) < config.min_iou:
+                    continue
+                mask = result.segmentation_masks[0].numpy_view()
+                out.mask[p, t] = cv2.resize(np.asarray(mask, np.float32), (S, S), interpolation=cv2.INTER_AREA)
+                out.box[p, t] = (left, top, left + size, top + size)
+                out.ok[p, t] = True
+    return out
