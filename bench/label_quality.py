@@ -117,6 +117,18 @@ def main() -> None:
     report["shipped_table"] = rows
     print_table(rows, f"Shipped defaults {shipped.model_dump()}")
 
+    lenient = shipped.model_copy(update={"invalid_needs_reliable": True})
+    rows_lenient = {p["name"]: refilter(p, lenient) for p in prepared}
+    report["invalid_needs_reliable_table"] = rows_lenient
+    print("\n## Dropping e = 1 transitions only where c = 1 (invalid_needs_reliable) vs the paper's rule\n")
+    print("| scene | good kept (paper / c=1 only) | err share after | delta_avg after | labelled points |")
+    print("|---|---|---|---|---|")
+    for name in rows:
+        a, b = rows[name], rows_lenient[name]
+        print(f"| {name} | {fmt(a['good_kept'])} / {fmt(b['good_kept'])} | {fmt(a['after']['erroneous_share'], 4)} / "
+              f"{fmt(b['after']['erroneous_share'], 4)} | {fmt(a['after']['delta_avg'])} / {fmt(b['after']['delta_avg'])} | "
+              f"{a['after']['labelled_points']} / {b['after']['labelled_points']} |")
+
     if args.sweep:
         results = []
         for values in itertools.product(*GRID.values()):

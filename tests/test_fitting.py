@@ -81,3 +81,60 @@ def test_shape_is_one_per_track_and_gaps_and_bad_frames_are_reported(exact_fit):
     # the filled gap lies between its neighbours
     z = fit.transl[0, 5:10, 2]
     assert min(z[0], z[-1]) - 0.2 < z[2] < max(z[0], z[-1]) + 0.2
+
+
+def _rendered_silhouettes(scene, side=64, scale=1.3):
+    """Silhouettes of the scene's people drawn from their projected triangles (the truth)."""
+    import cv2
+
+    from anthrotap.mesh.silhouette import Silhouettes
+
+    P, T = scene.vertices.shape[:2]
+    W, H = scene.intrinsics.width, scene.intrinsics.height
+    out = Silhouettes(np.zeros((P, T, side, side), np.float32), np.full((P, T, 4), np.nan, np.float32),
+                      np.zeros((P, T), bool))
+    for p in range(P):
+        for t in range(T):
+            xy, _ = project(scene.vertices[p, t], scene.intrinsics)
+            x0, y0 = xy.min(0)
+            x1, y1 = xy.max(0)
+            size = max(x1 - x0, y1 - y0) * scale
+            left, top = (x0 + x1 - size) / 2, (y0 + y1 - size) / 2
+            local = (xy - [left, top] + 0.5) / size * side * 8  # 8x supersampled mask of the crop square
+            big = np.zeros((side * 8, side * 8), np.uint8)
+            cv2.fillPoly(big, np.round(local[scene.faces]).astype(np.int32), 1)
+            out.mask[p, t] = cv2.resize(big.astype(np.float32), (side, side), interpolation=cv2.INTER_AREA)
+            out.box[p, t] = (left, top, left + size, top + size)
+            out.ok[p, t] = True
+    return out
+
+
+def test_silhouettes_pull_a_too_narrow_fit_back_onto_the_body(body, keypoint_model):
+    """Keypoints pulled 25% towards the body's midline (a body fitted to them is too narrow) plus
+    2 px of noise, world landmarks likewise narrowed: with the true silhouettes (drawn from the
+    scene's triangles) the vertex error drops."""
+    from anthrotap.mesh.silhouette import SilhouetteConfig
+
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=12, width=320, height=180, seed=4), body)
+    k3 = keypoint_model.from_vertices(scene.vertices[0])[None]
+    k2, _ = project(k3, scene.intrinsics)
+    centre = k2.mean(2, keepdims=True)
+    k2 = centre + (k2 - centre) * np.array([0.75, 1.0], np.float32)
+    rng = np.random.default_rng(0)
+    k2 = k2 + rng.normal(0, 2.0, k2.shape).astype(np.float32)
+    world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
+    world = world + rng.normal(0, 0.03, world.shape).astype(np.float32)
+    world[..., 0] *= 0.75
+    conf = np.ones(k2.shape[:3], np.float32)
+    ones = np.ones((1, 12), bool)
+    sil = _rendered_silhouettes(scene)
+
+    def vertex_error(silhouettes):
+        fit = fit_people(k2, conf, world, ones, ones, scene.intrinsics, body, FitConfig(), silhouettes,
+                         SilhouetteConfig(weight=5.0))
+        verts = body.posed_vertices(fit.body_pose[0], fit.phenotype[:1], fit.global_orient[0], fit.transl[0])
+        e = np.linalg.norm(project(verts, scene.intrinsics)[0] - project(scene.vertices[0], scene.intrinsics)[0], axis=-1)
+        return float(np.median(e))
+
+    without, with_sil = vertex_error(None), vertex_error(sil)
+    assert with_sil < 0.92 * without, (with_sil, without)  # measured: 2.46 vs 2.88 px

@@ -178,8 +178,8 @@ def _silhouette_vertices(body, n: int) -> np.ndarray:
 
 def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
     """Per fitted row with a mask: the outside-distance map (torch (n, 1, S, S), frame px), the
-    crop square (n, 3: left, top, size), mask points (n, M, 2) frame px, their validity (n, M),
-    and the row indices. None when no row has a mask."""
+    crop square (n, 3: left, top, size), mask outline points (n, M, 2) frame px, their validity
+    (n, M), and the row indices. None when no row has a mask."""
     silhouettes, cfg, vmodel = sil
     rows = np.flatnonzero(silhouettes.ok[rp, rt])
     if not len(rows):
@@ -195,7 +195,10 @@ def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
         dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 3) * (size / S)
         dts.append(dt)
         squares.append((x0, y0, size))
-        yx = np.argwhere(inside)
+        # outline pixels: the body's outline must reach them (interior pixels would pull the
+        # sparse vertices towards cell centroids, a bias)
+        edge = inside & ~cv2.erode(inside.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        yx = np.argwhere(edge)
         pick = yx[rng.choice(len(yx), min(cfg.mask_points, len(yx)), replace=False)] if len(yx) else np.zeros((0, 2))
         xy = np.stack([x0 + (pick[:, 1] + 0.5) * size / S - 0.5, y0 + (pick[:, 0] + 0.5) * size / S - 0.5], -1)
         full = np.zeros((cfg.mask_points, 2)); ok = np.zeros(cfg.mask_points, bool)
@@ -207,7 +210,9 @@ def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
 
 
 def _silhouette_loss(terms, pose_full, coeffs_v, rbp, transl, R, Kt, huber: float) -> torch.Tensor:
-    """Silhouette loss summed over the rows with masks (per cent of the box height, Huber)."""
+    """Silhouette loss summed over the rows with masks (per cent of the box height, Huber): projected
+    vertices outside the mask (distance to it) + mask outline points farther from the nearest
+    projected vertex than the vertices' own spacing."""
     dt, squares, pts, valid, rows, h, vmodel, cfg = terms
     verts = vmodel.keypoints(pose_full[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
     z = verts[..., 2].clamp(min=1e-3)
@@ -216,7 +221,10 @@ def _silhouette_loss(terms, pose_full, coeffs_v, rbp, transl, R, Kt, huber: floa
     outside = F.grid_sample(dt, grid[:, None], mode="bilinear", padding_mode="border", align_corners=False)[:, 0, 0]
     out_term = _huber(outside / h[:, None] * 100, huber).mean(-1)
     d = torch.cdist(pts, xy)  # (n, M, Vs)
-    cover = _huber(d.min(-1).values / h[:, None] * 100, huber)
+    with torch.no_grad():  # no penalty within the vertices' own spacing (they are a sparse sample)
+        spacing = torch.cdist(xy, xy).add_(torch.eye(xy.shape[1]) * 1e9).min(-1).values.median(-1).values
+    gap = (d.min(-1).values - spacing[:, None]).clamp(min=0)
+    cover = _huber(gap / h[:, None] * 100, huber)
     cover_term = (cover * valid).sum(-1) / valid.sum(-1).clamp(min=1)
     return 10.0 * cfg.weight * (out_term + cover_term).sum()
 
@@ -320,7 +328,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         if it <= config.shape_iterations or not config.fit_shape:
             phen = torch.sigmoid(shape_logit)
             coeffs, rbp = model.shape_coefficients(phen)
-            if sil_terms is not None:
+            if sil_terms is not None:  # (the shape is fitted before the silhouette term starts)
                 coeffs_v = sil_terms[6].shape_coefficients(phen)[0]
             if it == config.shape_iterations:  # shape frozen from here on: no more rest-model gradients
                 shape_logit.requires_grad_(False)
@@ -330,7 +338,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         transl = transl_of(R, hip)
         kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
         loss = data_loss(kp3, all_rows).sum()
-        if sil_terms is not None:
+        if sil_terms is not None and it >= sil_terms[7].start * config.iterations:
             srows = sil_terms[4]
             loss = loss + _silhouette_loss(sil_terms, _full_pose(pose, bones, J), coeffs_v[track_t[srows]],
                                            rbp[track_t[srows]], transl, R, Kt, config.huber_2d)

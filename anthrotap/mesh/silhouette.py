@@ -34,7 +34,8 @@ class SilhouetteConfig(BaseModel):
     min_iou: float = Field(0.3, ge=0, le=1)
     max_contact_iou: float = Field(0.05, ge=0, le=1, description="frames overlapping another track more get no mask")
     vertices: int = Field(128, ge=8, description="mesh vertices projected into the mask (farthest-point sampled)")
-    mask_points: int = Field(48, ge=4, description="mask pixels pulled onto the mesh per frame")
+    mask_points: int = Field(48, ge=4, description="mask outline pixels the mesh outline must reach, per frame")
+    start: float = Field(0.5, ge=0, lt=1, description="the term joins the whole-track fit after this share of its steps")
 
 
 class Silhouettes:
