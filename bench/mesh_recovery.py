@@ -111,7 +111,8 @@ def real_clip(out: Path):
 def speed(body, repeats: int):
     """Medians over repeats on the real clip (120 frames, 640x360): seconds of each sub-step of
     the default mesh recovery (detection with one and two tile levels, tracking, crop re-runs,
-    re-linking, left/right repair, fitting) and person-frames/s end to end; plus fitting
+    re-linking, left/right repair, silhouette masks, fitting with and without them) and
+    person-frames/s end to end (default path); plus fitting
     person-frames/s on exact keypoints of a 2-person, 120-frame scene."""
     from anthrotap.mesh.detect import DetectionConfig
     from anthrotap.mesh.fit import FitConfig
@@ -119,6 +120,7 @@ def speed(body, repeats: int):
     from anthrotap.mesh.orientation import repair_left_right
     from anthrotap.mesh.recall import recover_missed
     from anthrotap.mesh.reid import relink_tracks
+    from anthrotap.mesh.silhouette import person_silhouettes
     from anthrotap.mesh.track import TrackingConfig, drop_short_tracks, track_people
     from anthrotap.camera import Intrinsics
     from anthrotap.video import read_frames
@@ -142,13 +144,17 @@ def speed(body, repeats: int):
         tracks, _ = timed("re-linking", relink_tracks, frames, tracks)
         tracks = drop_short_tracks(tracks, 10)
         tracks, _ = timed("left/right repair", repair_left_right, tracks)
+        sil = timed("silhouette masks", person_silhouettes, frames, tracks)
         sel = BLAZEPOSE_TO_FIT
-        timed("fitting", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
-              tracks.observed, tracks.span, K, body)
+        timed("fitting (with silhouettes)", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel],
+              tracks.world[:, :, sel], tracks.observed, tracks.span, K, body, None, sil)
+        timed("fitting without silhouettes", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel],
+              tracks.world[:, :, sel], tracks.observed, tracks.span, K, body)
         person_frames.append(int(tracks.observed.sum()))
     out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames),
            "person_frames": int(np.median(person_frames))}
-    total = sum(v for k, v in out["seconds"].items() if k != "detection, 1 tile level")
+    total = sum(v for k, v in out["seconds"].items() if k not in ("detection, 1 tile level",
+                                                                  "fitting without silhouettes"))
     out["seconds_total_default"] = total
     out["person_frames_per_s_end_to_end"] = out["person_frames"] / total
     scene = generate_scene(SceneConfig(n_people=2, n_frames=120, seed=2), body)

@@ -43,6 +43,8 @@ class DetectionConfig(BaseModel):
     tile_every: int = Field(4, ge=0, description="every n-th frame, also search square tiles for people (0: never)")
     tile_levels: int = Field(2, ge=1, le=4, description="tile sizes: the short side, then half of it, ... "
                              "(level k: side = short side / k, overlapping grid); small tiles find small people")
+    small_tile_every: int = Field(8, ge=1, description="levels 2 and up are searched every n-th frame only; crop "
+                                  "re-runs fill the frames between")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -126,7 +128,9 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     T, H, W, _ = frames.shape
     scale = min(1.0, config.max_side / max(H, W))
     tiles = _tile_windows(H, W, config.tile_levels) if config.tile_every else []
-    tile_frames = list(range(0, T, config.tile_every)) if tiles else []
+    small = any(side < min(H, W) for *_, side in tiles)
+    tile_frames = sorted(set(range(0, T, config.tile_every)) | (set(range(0, T, config.small_tile_every)) if small else set())) \
+        if tiles else []
     # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
     # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
     pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
@@ -175,7 +179,12 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
     with _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
         for t in tile_frames:
             frame, found = frames[t], []
+            full = min(frame.shape[:2])
             for left, top, side in tiles:
+                if side < full and t % config.small_tile_every:  # small tiles: every small_tile_every-th frame
+                    continue
+                if side == full and t % config.tile_every:
+                    continue
                 tile = frame[top:top + side, left:left + side]
                 if side > config.max_side:
                     tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
