@@ -232,6 +232,29 @@ def find_offsets(views, cams, scale256, match_px, search=8, chosen=None, offsets
     return offsets, table
 
 
+def find_offsets_joint(views, cams, seeds, search=8, stride=2):
+    """Integer frame offsets of views 1..3 against view 0: a joint search over (-search..search)^3
+    minimising the median all-view reprojection error of the seed tracks' fitted body keypoints
+    (21 per frame; every ``stride``-th frame). Coordinate descent on labels found different local
+    minima from run to run; the joint search on keypoints does not depend on the starting point."""
+    import itertools
+
+    C = len(cams)
+    T = min(views[f"v{c}_label"].shape[1] for c in range(C))
+    kp = np.stack([views[f"v{c}_keypoints"][seeds[c][0], :T].transpose(1, 0, 2) for c in range(C)])  # (C, K, T, 2)
+    best, best_err, table = None, np.inf, {}
+    for combo in itertools.product(range(-search, search + 1), repeat=C - 1):
+        offsets = [0, *combo]
+        pts, ok = _shift(kp, np.isfinite(kp).all(-1), offsets)
+        pts, ok = pts[:, :, ::stride], ok[:, :, ::stride]
+        errs = _reprojection_errors(cams, pts.reshape(C, -1, 2), ok.reshape(C, -1))
+        e = float(np.nanmedian(np.concatenate(list(errs.values()))))
+        table[tuple(combo)] = e
+        if e < best_err:
+            best, best_err = offsets, e
+    return best, table
+
+
 def score(cams, pts, lab, scale256) -> dict:
     """delta_x and delta_avg per held-out view and over all, at the 256-px scale."""
     C = len(cams)
@@ -333,13 +356,15 @@ def main() -> None:
     factor = H / cams_full[0].size_wh[1]  # decoded height / 1920
     cams = [cam.scaled(factor) for cam in cams_full]
     scale256 = 256.0 / max(int(v) for v in views["v0_size"])
-    offsets, _ = find_offsets(views, cams, scale256, args.match_px, chosen=seed_tracks(views, cams, [0] * 4))
-    chosen = subject_labels(views, cams, scale256, args.match_px, offsets)[2]
-    offsets, table = find_offsets(views, cams, scale256, args.match_px, chosen=chosen, offsets=offsets)
-    pts, lab, chosen = subject_labels(views, cams, scale256, args.match_px, offsets, chosen)
+    seeds = seed_tracks(views, cams, [0] * 4)
+    offsets, table = find_offsets_joint(views, cams, seeds)
+    seeds = seed_tracks(views, cams, offsets)  # again, in sync
+    offsets, table = find_offsets_joint(views, cams, seeds)
+    pts, lab, chosen = subject_labels(views, cams, scale256, args.match_px, offsets, seeds)
+    near = sorted(table.items(), key=lambda kv: kv[1])[:5]
     report = {
         "decoded_hw": views["v0_size"].tolist(), "frame_offsets": offsets,
-        "offset_search_median_px": {cams[c].name: {str(k): round(v, 2) for k, v in s.items()} for c, s in table.items()},
+        "offset_search_best5_median_px": {str([0, *k]): round(v, 3) for k, v in near},
         "subject_tracks": {cams[c].name: chosen[c] for c in range(4)},
         "tracks_per_view": {cams[c].name: int(views[f"v{c}_tracked"].shape[0]) for c in range(4)},
         "labels_per_view": {cams[c].name: int(views[f"v{c}_label"].sum()) for c in range(4)},

@@ -80,6 +80,22 @@ def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig
     }
 
 
+def referee_agreement(body, ids, frames: int = 20) -> dict:
+    """Share of in-view sampled vertices on which the renderer's truth and exact ray casting agree."""
+    from anthrotap.synth import ground_truth_visibility
+    from anthrotap.synth.referee import rendered_truth
+
+    out = {}
+    for name in ("2p crossing", "2p + occluder", "crowd 6 small"):
+        scene = generate_scene(SceneConfig(n_frames=frames, **SCENES[name]), body)
+        truth = rendered_truth(scene, ids)
+        P, T = scene.vertices.shape[:2]
+        ray = ground_truth_visibility(scene, ids).transpose(0, 2, 1).reshape(P * len(ids), T) & truth.in_view
+        out[name] = {"agreement": float((truth.visible == ray)[truth.in_view].mean()),
+                     "vertices_in_view": int(truth.in_view.sum())}
+    return out
+
+
 def print_synthetic(rows) -> None:
     print(f"| scene | fps | tracks/people | meshed | ID sw | tracks per person | mirrored | v@256 med | pf/s | "
           f"d_avg | err% | pts/pf | oracle d_avg | oracle err% | oracle pts/pf |")
@@ -178,7 +194,8 @@ def main():
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--fps", type=float, nargs="+", default=[30.0, 10.0])
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
-    parser.add_argument("--part", nargs="+", default=["synthetic", "real", "speed"], choices=["synthetic", "real", "speed"])
+    parser.add_argument("--part", nargs="+", default=["synthetic", "real", "speed"],
+                        choices=["synthetic", "real", "speed", "referee"])
     parser.add_argument("--json", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
     parser.add_argument("--repeats", type=int, default=3)
@@ -197,6 +214,9 @@ def main():
               "truth from the renderer):\n")
         print_synthetic(rows)
         report["synthetic"] = rows
+    if "referee" in args.part:
+        report["referee"] = referee_agreement(body, ids)
+        print("renderer truth vs exact ray casting (20 frames, 300 vertices per person):", json.dumps(report["referee"]))
     if "real" in args.part:
         report["real"] = real_clip(args.out)
         print("Sports2D demo clip (640x360):", json.dumps(report["real"], indent=1))

@@ -138,3 +138,21 @@ def test_silhouettes_pull_a_too_narrow_fit_back_onto_the_body(body, keypoint_mod
 
     without, with_sil = vertex_error(None), vertex_error(sil)
     assert with_sil < 0.92 * without, (with_sil, without)  # measured: 2.46 vs 2.88 px
+
+
+def test_empty_or_broken_silhouettes_do_not_break_the_fit(body, keypoint_model):
+    """Regression: a mask flagged usable but empty gave an infinite distance map, NaN gradients
+    and a segfault in grid_sample's backward (the annotate CLI on the real clip died)."""
+    from anthrotap.mesh.silhouette import SilhouetteConfig
+
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=6, width=320, height=180, seed=4), body)
+    k3 = keypoint_model.from_vertices(scene.vertices[0])[None]
+    k2, _ = project(k3, scene.intrinsics)
+    world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
+    sil = _rendered_silhouettes(scene)
+    sil.mask[0, 1] = 0.0  # empty
+    sil.box[0, 2] = np.nan  # no crop square
+    ones = np.ones((1, 6), bool)
+    fit = fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body, FitConfig(),
+                     sil, SilhouetteConfig())
+    assert np.isfinite(fit.body_pose).all() and np.isfinite(fit.transl).all() and fit.fitted.all()

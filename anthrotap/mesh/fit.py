@@ -181,10 +181,12 @@ def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
     crop square (n, 3: left, top, size), mask outline points (n, M, 2) frame px, their validity
     (n, M), and the row indices. None when no row has a mask."""
     silhouettes, cfg, vmodel = sil
-    rows = np.flatnonzero(silhouettes.ok[rp, rt])
+    S = silhouettes.mask.shape[-1]
+    ok = silhouettes.ok[rp, rt] & ((silhouettes.mask[rp, rt] >= 0.5).sum((-1, -2)) >= 16)  # masks with a body in them
+    ok &= np.isfinite(silhouettes.box[rp, rt]).all(-1)
+    rows = np.flatnonzero(ok)
     if not len(rows):
         return None
-    S = silhouettes.mask.shape[-1]
     rng = np.random.default_rng(0)
     dts, squares, pts, valid = [], [], [], []
     for i in rows:
@@ -192,7 +194,7 @@ def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
         x0, y0, x1, _ = silhouettes.box[rp[i], rt[i]]
         size = float(x1 - x0)
         inside = m >= 0.5
-        dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 3) * (size / S)
+        dt = np.minimum(cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 3), 2.0 * S) * (size / S)
         dts.append(dt)
         squares.append((x0, y0, size))
         # outline pixels: the body's outline must reach them (interior pixels would pull the
@@ -217,12 +219,17 @@ def _silhouette_loss(terms, pose_full, coeffs_v, rbp, transl, R, Kt, huber: floa
     verts = vmodel.keypoints(pose_full[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
     z = verts[..., 2].clamp(min=1e-3)
     xy = torch.stack([Kt[0] * verts[..., 0] / z + Kt[2], Kt[1] * verts[..., 1] / z + Kt[3]], -1)  # (n, Vs, 2)
-    grid = (xy - squares[:, None, :2] + 0.5) / squares[:, None, 2:3] * 2 - 1
+    # grid_sample's CPU backward writes out of bounds for NaN coordinates (a segfault): keep the
+    # grid finite and near the crop whatever the parameters do
+    grid = ((xy - squares[:, None, :2] + 0.5) / squares[:, None, 2:3] * 2 - 1)
+    grid = torch.nan_to_num(grid, nan=0.0, posinf=1.5, neginf=-1.5).clamp(-1.5, 1.5)
     outside = F.grid_sample(dt, grid[:, None], mode="bilinear", padding_mode="border", align_corners=False)[:, 0, 0]
     out_term = _huber(outside / h[:, None] * 100, huber).mean(-1)
-    d = torch.cdist(pts, xy)  # (n, M, Vs)
+    diff = pts[:, :, None] - xy[:, None]  # (n, M, Vs, 2); smooth at 0 (cdist's gradient is NaN there)
+    d = (diff ** 2).sum(-1).add(1e-6).sqrt()
     with torch.no_grad():  # no penalty within the vertices' own spacing (they are a sparse sample)
-        spacing = torch.cdist(xy, xy).add_(torch.eye(xy.shape[1]) * 1e9).min(-1).values.median(-1).values
+        pair = ((xy[:, :, None] - xy[:, None]) ** 2).sum(-1).sqrt() + torch.eye(xy.shape[1]) * 1e9
+        spacing = torch.nan_to_num(pair.min(-1).values.median(-1).values, nan=0.0)
     gap = (d.min(-1).values - spacing[:, None]).clamp(min=0)
     cover = _huber(gap / h[:, None] * 100, huber)
     cover_term = (cover * valid).sum(-1) / valid.sum(-1).clamp(min=1)
