@@ -5,8 +5,9 @@ cross each other, optional scene occluders (boxes, poles) that mesh recovery doe
 a textured background wall, and a pinhole camera that may pan and drift. World frame = the camera
 frame of frame 0 (x right, y down, z forward, metres). All people share the body model's faces.
 
-Ground truth: camera-frame vertices (P, T, V, 3) of every person, so 2D tracks are their
-projections and visibility is exact ray casting against all people and occluders.
+Ground truth: camera-frame vertices (P, T, V, 3) of every person. The benchmarks read tracks and
+visibility from the renderer (:mod:`.referee`); :func:`ground_truth_visibility` (the project's
+ray casting) is kept for comparisons with it.
 """
 
 from dataclasses import dataclass, field
