@@ -2,6 +2,13 @@ import numpy as np
 import pytest
 
 
+#: Mesh recovery settings of the orchestration, cache and fault tests, which check how stages run,
+#: resume and are keyed, not label accuracy: the small tiles and the silhouette term (which
+#: double the stage's time) are off there. The defaults run in test_annotate_real (CLI), the
+#: detection, fitting, re-linking and orientation tests, and the benchmarks.
+ORCHESTRATION_MESH = {"detection": {"tile_levels": 1}, "silhouette": {"enabled": False}}
+
+
 @pytest.fixture(scope="session")
 def body():
     from anthrotap.body import load_body_model

@@ -7,6 +7,7 @@ verifies, and a re-run computes only what is missing.
 """
 
 import os
+from pathlib import Path
 import subprocess
 import sys
 
@@ -25,14 +26,20 @@ STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "filter
 def _params(clip, tmp_path, cache_root=None):
     from flows.annotate import AnnotateParameters
 
+    from conftest import ORCHESTRATION_MESH
+
     return AnnotateParameters(inputs=[str(clip)], output_root=str(tmp_path / "out"),
-                              cache_root=str(cache_root or tmp_path / "cache"))
+                              cache_root=str(cache_root or tmp_path / "cache"),
+                              config={"mesh_recovery": ORCHESTRATION_MESH})
 
 
 def _cli(params, server, extra_env=None, wait=True):
     env = {**os.environ, "PREFECT_API_URL": server, **(extra_env or {})}
+    config = Path(params.output_root).parent / "annotate_config.json"
+    config.parent.mkdir(parents=True, exist_ok=True)
+    config.write_text(params.config.model_dump_json())  # the same settings as the in-process runs
     cmd = [sys.executable, "-m", "anthrotap.cli", "annotate", *params.inputs, "--out", params.output_root,
-           "--cache", params.cache_root]
+           "--cache", params.cache_root, "--config", str(config)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     if wait:
         proc.out, proc.err = proc.communicate(timeout=300)

@@ -28,8 +28,10 @@ DOWNSTREAM = ("filtering", "metrics", "export")
 def _params(clip, tmp_path, **config):
     from flows.annotate import AnnotateParameters
 
+    from conftest import ORCHESTRATION_MESH
+
     return AnnotateParameters(inputs=[str(clip)], output_root=str(tmp_path / "out"), cache_root=str(tmp_path / "cache"),
-                              config=AnnotateConfig(**config))
+                              config=AnnotateConfig(**{"mesh_recovery": ORCHESTRATION_MESH, **config}))
 
 
 def _hits(summary):
@@ -50,7 +52,8 @@ def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
     warm = annotate(params)
     assert all(_hits(warm).values())
     assert warm["videos"][0]["tracks_kept"] == cold["videos"][0]["tracks_kept"]
-    retuned = annotate(params.model_copy(update={"config": AnnotateConfig(filtering=FilterParams(tau_dist=2.5))}))
+    retuned = annotate(params.model_copy(update={"config": params.config.model_copy(
+        update={"filtering": FilterParams(tau_dist=2.5)})}))
     hits = _hits(retuned)
     assert all(hits[s] for s in UPSTREAM) and not any(hits[s] for s in DOWNSTREAM)
     cache = StageCache(params.cache_root)

@@ -23,8 +23,11 @@ pytestmark = pytest.mark.slow
 def _params(inputs, tmp_path, **config):
     from flows.annotate import AnnotateParameters
 
+    from conftest import ORCHESTRATION_MESH
+
     return AnnotateParameters(inputs=[str(i) for i in inputs], output_root=str(tmp_path / "out"),
-                              cache_root=str(tmp_path / "cache"), config=AnnotateConfig(**config))
+                              cache_root=str(tmp_path / "cache"),
+                              config=AnnotateConfig(**{"mesh_recovery": ORCHESTRATION_MESH, **config}))
 
 
 def assert_labels_match_entries(row: dict, cache_root, config: AnnotateConfig) -> dict:
