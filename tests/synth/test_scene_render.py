@@ -98,3 +98,33 @@ def test_rendered_truth_hand_made_wall(body):
     behind = SyntheticScene(**{**base.__dict__, "occluders": [wall(z + 2.0)]})
     vis = rendered_truth(behind, ids).visible[:, 0][rendered_truth(behind, ids).in_view[:, 0]]
     assert 0.25 < vis.mean() < 0.75  # about the half of the body facing the camera
+
+
+def test_identity_figures_count_switches_fragments_and_recall(body):
+    """The benchmark's identity figures on hand-made recoveries of a 2-person scene: the truth
+    itself; the two people exchanged half-way (2 switches); one person split in two tracks
+    (a fragment, no switch); one person missing in half the frames (recall 0.75)."""
+    from anthrotap.mesh.keypoints import KeypointModel
+    from anthrotap.synth.evaluate import identity_figures
+
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=8, width=192, height=108, seed=6,
+                                       depth_range_m=(4.0, 4.5)), body)
+    km = KeypointModel(body)
+    V = scene.vertices
+    T = V.shape[1]
+    everyone = np.ones((2, T), bool)
+    truth = identity_figures(V, everyone, scene, km.from_vertices)
+    assert truth["meshed_share"] == 1.0 and truth["identity_switches"] == 0 and truth["tracks_per_person"] == [1, 1]
+    assert truth["mirrored_share"] == 0.0 and truth["false_tracks"] == 0
+    swapped = V.copy()
+    swapped[0, 4:], swapped[1, 4:] = V[1, 4:], V[0, 4:]
+    f = identity_figures(swapped, everyone, scene, km.from_vertices)
+    assert f["identity_switches"] == 2 and f["track_changes"] == 2
+    split = np.concatenate([V[:1], V[1:2], V[:1]])  # person 0 as tracks 0 and 2
+    tracked = np.array([[True] * 4 + [False] * 4, [True] * 8, [False] * 4 + [True] * 4])
+    f = identity_figures(np.where(tracked[..., None, None], split, np.nan), tracked, scene, km.from_vertices)
+    assert f["identity_switches"] == 0 and f["track_changes"] == 1 and f["tracks_per_person"] == [2, 1]
+    half = everyone.copy()
+    half[1, ::2] = False
+    f = identity_figures(np.where(half[..., None, None], V, np.nan), half, scene, km.from_vertices)
+    assert f["meshed_share"] == 0.75
