@@ -136,10 +136,11 @@ def _reprojection_errors(cams, pts, ok, hold: int | None = None):
     return errs
 
 
-def subject_labels(views: dict, cams, scale256: float, match_px: float, offsets, chosen=None,
-                   select: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+def subject_labels(views: dict, cams, scale256: float, match_px: float, offsets,
+                   chosen=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(C, Q, T, 2) subject label positions and (C, Q, T) labels, plus the track ids used per view
-    (``chosen``: start from these; ``select``: add the tracks that agree with the others)."""
+    (starting from ``chosen``, default :func:`seed_tracks`, and adding the tracks that agree with
+    the other views)."""
     C = len(cams)
     Q = len(views["vertex_ids"])
     T = min(views[f"v{c}_label"].shape[1] for c in range(C))
@@ -159,7 +160,7 @@ def subject_labels(views: dict, cams, scale256: float, match_px: float, offsets,
                 lab[c] |= free
         return _shift(pts, lab, offsets)
 
-    for c in range(C if select else 0):
+    for c in range(C):
         for p in range(per[c][1].shape[0]):
             if p in chosen[c] or per[c][1][p].sum() < 20:
                 continue
@@ -210,26 +211,6 @@ def _shift(pts, lab, offsets):
         out_p[c][:, ok] = pts[c][:, src[ok]]
         out_l[c][:, ok] = lab[c][:, src[ok]]
     return out_p, out_l
-
-
-def find_offsets(views, cams, scale256, match_px, search=8, chosen=None, offsets=None):
-    """Integer frame offsets of views 1..3 against view 0, by coordinate descent on the median
-    reprojection error of all labels of the tracks ``chosen`` (default: :func:`seed_tracks`)."""
-    C = len(cams)
-    offsets = list(offsets or [0] * C)
-    table = {}
-    for _ in range(2):
-        for c in range(1, C):
-            scores = {}
-            for o in range(-search, search + 1):
-                trial = list(offsets)
-                trial[c] = o
-                pts, lab = subject_labels(views, cams, scale256, match_px, trial, chosen, select=False)[:2]
-                errs = _reprojection_errors(cams, pts.reshape(C, -1, 2), lab.reshape(C, -1))
-                scores[o] = float(np.nanmedian(np.concatenate([e for e in errs.values()])))
-            offsets[c] = min(scores, key=scores.get)
-            table[c] = scores
-    return offsets, table
 
 
 def find_offsets_joint(views, cams, seeds, search=8, stride=2):
@@ -294,7 +275,7 @@ def referee_calibration(cams, pts, lab, scale256, sigmas=(0.0, 1.0, 2.0), seed=0
     return out
 
 
-def mirrored_share(views, cams, chosen, offsets, scale256) -> dict:
+def mirrored_share(views, cams, chosen, offsets) -> dict:
     """Share of each view's subject frames whose fitted keypoints are left-right mirrored against
     the keypoints triangulated from the other views' fits."""
     from anthrotap.mesh.landmarks import FIT_NAMES
@@ -370,7 +351,7 @@ def main() -> None:
         "labels_per_view": {cams[c].name: int(views[f"v{c}_label"].sum()) for c in range(4)},
         "score": score(cams, pts, lab, scale256),
         "referee": referee_calibration(cams, pts, lab, scale256),
-        "mirrored": mirrored_share(views, cams, chosen, offsets, scale256),
+        "mirrored": mirrored_share(views, cams, chosen, offsets),
         "mesh_recovery_seconds": {cams[c].name: float(views[f"v{c}_seconds_mesh"]) for c in range(4)},
     }
     print(json.dumps(report, indent=1))

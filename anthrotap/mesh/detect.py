@@ -75,7 +75,7 @@ class Detections:
         return cls(kp, conf, world, np.array([len(f) for f in per_frame], np.int64))
 
 
-def _landmarker(config: DetectionConfig, video_mode: bool, num_poses: int):
+def _landmarker(config: DetectionConfig, video_mode: bool, num_poses: int, masks: bool = False):
     with warnings.catch_warnings():  # protobuf deprecation noise from inside mediapipe
         warnings.simplefilter("ignore", UserWarning)
         from mediapipe.tasks.python import BaseOptions
@@ -88,6 +88,7 @@ def _landmarker(config: DetectionConfig, video_mode: bool, num_poses: int):
         min_pose_detection_confidence=config.min_detection_confidence,
         min_pose_presence_confidence=config.min_presence_confidence,
         min_tracking_confidence=config.min_tracking_confidence,
+        output_segmentation_masks=masks,
     )
     return vision.PoseLandmarker.create_from_options(options)
 
@@ -213,6 +214,26 @@ def _new_people(found, candidates) -> list:
     return extra
 
 
+def square_crop(frame, box, scale: float, side: int):
+    """The square around ``box`` (4,) x0, y0, x1, y1 px, ``scale`` times its longer side, from
+    ``frame`` (H, W, 3), black outside the frame and resized to ``side`` x ``side``.
+
+    Returns (crop (side, side, 3) uint8, left, top, size): the square's corner and side in frame
+    pixels; None when the square misses the frame.
+    """
+    H, W = frame.shape[:2]
+    x0, y0, x1, y1 = np.asarray(box, np.float64)
+    size = int(round(max(x1 - x0, y1 - y0, 8.0) * scale))
+    left, top = int(round((x0 + x1 - size) / 2)), int(round((y0 + y1 - size) / 2))
+    sx0, sy0, sx1, sy1 = max(left, 0), max(top, 0), min(left + size, W), min(top + size, H)
+    if sx1 <= sx0 or sy1 <= sy0:
+        return None
+    crop = np.zeros((size, size, 3), np.uint8)
+    crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = frame[sy0:sy1, sx0:sx1]
+    crop = cv2.resize(crop, (side, side), interpolation=cv2.INTER_AREA if size > side else cv2.INTER_LINEAR)
+    return crop, left, top, size
+
+
 class CropDetector:
     """Re-runs the landmark model on square crops around given boxes (one model, many crops).
 
@@ -237,17 +258,10 @@ class CropDetector:
 
         Returns None or (xy (33, 2) px, confidence (33,), world (33, 3)) in pixels of the frames.
         """
-        _, H, W, _ = self.frames.shape
-        x0, y0, x1, y1 = np.asarray(box, np.float64)
-        size = int(round(max(x1 - x0, y1 - y0, 8.0) * self.config.crop_scale))
-        left, top = int(round((x0 + x1 - size) / 2)), int(round((y0 + y1 - size) / 2))
-        sx0, sy0, sx1, sy1 = max(left, 0), max(top, 0), min(left + size, W), min(top + size, H)
-        if sx1 <= sx0 or sy1 <= sy0:
+        square = square_crop(self.frames[t], box, self.config.crop_scale, self.config.crop_side)
+        if square is None:
             return None
-        crop = np.zeros((size, size, 3), np.uint8)  # black outside the frame
-        crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = self.frames[t][sy0:sy1, sx0:sx1]
-        side = self.config.crop_side
-        crop = cv2.resize(crop, (side, side), interpolation=cv2.INTER_AREA if size > side else cv2.INTER_LINEAR)
+        crop, left, top, size = square
         self.crops_run += 1
         people = _people(self._landmarker.detect(_mp_image(crop)), np.array([size, size], np.float64),
                          np.array([left, top], np.float64))

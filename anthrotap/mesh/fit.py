@@ -22,6 +22,7 @@ are optimised per frame; the better one seeds the joint fit of the whole track.
 import math
 import warnings
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -176,10 +177,21 @@ def _silhouette_vertices(body, n: int) -> np.ndarray:
     return np.asarray(farthest_point_sampling(body.rest_vertices, n), np.int64)
 
 
-def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
-    """Per fitted row with a mask: the outside-distance map (torch (n, 1, S, S), frame px), the
-    crop square (n, 3: left, top, size), mask outline points (n, M, 2) frame px, their validity
-    (n, M), and the row indices. None when no row has a mask."""
+class _SilhouetteTerms(NamedTuple):
+    """What the silhouette loss needs for the n fitted rows with a usable mask."""
+
+    dt: torch.Tensor  #: (n, 1, S, S) distance to the mask, frame px (0 inside)
+    squares: torch.Tensor  #: (n, 3) crop square left, top, size (frame px)
+    points: torch.Tensor  #: (n, M, 2) mask outline points, frame px
+    valid: torch.Tensor  #: (n, M) bool
+    rows: torch.Tensor  #: (n,) row indices into the batch
+    height: torch.Tensor  #: (n,) box height, px
+    vmodel: KeypointModel  #: the vertex subset's fast path
+    config: object  #: SilhouetteConfig
+
+
+def _silhouette_terms(sil, rp, rt, height) -> "_SilhouetteTerms | None":
+    """The silhouette terms of the batch rows (person rp, frame t); None when no row has a mask."""
     silhouettes, cfg, vmodel = sil
     S = silhouettes.mask.shape[-1]
     ok = silhouettes.ok[rp, rt] & ((silhouettes.mask[rp, rt] >= 0.5).sum((-1, -2)) >= 16)  # masks with a body in them
@@ -203,19 +215,19 @@ def _silhouette_terms(sil, rp, rt, height, config: FitConfig):
         yx = np.argwhere(edge)
         pick = yx[rng.choice(len(yx), min(cfg.mask_points, len(yx)), replace=False)] if len(yx) else np.zeros((0, 2))
         xy = np.stack([x0 + (pick[:, 1] + 0.5) * size / S - 0.5, y0 + (pick[:, 0] + 0.5) * size / S - 0.5], -1)
-        full = np.zeros((cfg.mask_points, 2)); ok = np.zeros(cfg.mask_points, bool)
-        full[:len(xy)], ok[:len(xy)] = xy, True
-        pts.append(full); valid.append(ok)
+        full = np.zeros((cfg.mask_points, 2)); filled = np.zeros(cfg.mask_points, bool)
+        full[:len(xy)], filled[:len(xy)] = xy, True
+        pts.append(full); valid.append(filled)
     t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
-    return (t(np.stack(dts))[:, None], t(squares), t(np.stack(pts)), t(np.stack(valid)), torch.as_tensor(rows),
-            t(height[rows]), vmodel, cfg)
+    return _SilhouetteTerms(t(np.stack(dts))[:, None], t(squares), t(np.stack(pts)), t(np.stack(valid)),
+                            torch.as_tensor(rows), t(height[rows]), vmodel, cfg)
 
 
 def _silhouette_loss(terms, pose_full, coeffs_v, rbp, transl, R, Kt, huber: float) -> torch.Tensor:
     """Silhouette loss summed over the rows with masks (per cent of the box height, Huber): projected
     vertices outside the mask (distance to it) + mask outline points farther from the nearest
     projected vertex than the vertices' own spacing."""
-    dt, squares, pts, valid, rows, h, vmodel, cfg = terms
+    dt, squares, pts, valid, rows, h, vmodel, cfg = terms  # a _SilhouetteTerms
     verts = vmodel.keypoints(pose_full[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
     z = verts[..., 2].clamp(min=1e-3)
     xy = torch.stack([Kt[0] * verts[..., 0] / z + Kt[2], Kt[1] * verts[..., 1] / z + Kt[3]], -1)  # (n, Vs, 2)
@@ -327,7 +339,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(config.iterations, 1), eta_min=config.learning_rate * 0.05)
     triples = _consecutive_triples(rp, rt)
     track_t = torch.as_tensor(track)
-    sil_terms = _silhouette_terms(sil, rp, rt, height, config) if sil is not None else None
+    sil_terms = _silhouette_terms(sil, rp, rt, height) if sil is not None else None
     coeffs_v = rbp_v = None
     all_rows = np.arange(B)
     for it in range(config.iterations):
@@ -336,7 +348,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
             phen = torch.sigmoid(shape_logit)
             coeffs, rbp = model.shape_coefficients(phen)
             if sil_terms is not None:  # (the shape is fitted before the silhouette term starts)
-                coeffs_v = sil_terms[6].shape_coefficients(phen)[0]
+                coeffs_v = sil_terms.vmodel.shape_coefficients(phen)[0]
             if it == config.shape_iterations:  # shape frozen from here on: no more rest-model gradients
                 shape_logit.requires_grad_(False)
                 phen, coeffs, rbp = phen.detach(), coeffs.detach(), rbp.detach()
@@ -345,8 +357,8 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         transl = transl_of(R, hip)
         kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
         loss = data_loss(kp3, all_rows).sum()
-        if sil_terms is not None and it >= sil_terms[7].start * config.iterations:
-            srows = sil_terms[4]
+        if sil_terms is not None and it >= sil_terms.config.start * config.iterations:
+            srows = sil_terms.rows
             loss = loss + _silhouette_loss(sil_terms, _full_pose(pose, bones, J), coeffs_v[track_t[srows]],
                                            rbp[track_t[srows]], transl, R, Kt, config.huber_2d)
         loss = loss + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum()

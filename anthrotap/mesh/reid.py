@@ -220,8 +220,7 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
                 movement = min(config.motion_weight * motion, config.reentry_cost)
             c = appearance + movement
             cost[i, j] = c
-    # a piece already continued by its own track (no contact cut) prefers that continuation only
-    # through the costs: every link, old or new, competes in one assignment
+    # every link, a track's own continuation included, competes in one assignment
     big = 1e6
     rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, big))
     nxt = {}
@@ -245,6 +244,7 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
     conf = np.zeros((Pn, T, K), np.float32)
     world = np.full((Pn, T, K, 3), np.nan, np.float32)
     observed = np.zeros((Pn, T), bool)
+    new_desc = np.full((Pn, T, desc.shape[-1]), np.nan, np.float32)  # appearance moves with its observation
     order = sorted(range(Pn), key=lambda c: min(pieces[i][1][0] for i in chains[c]))
     joined = 0
     for new, c in enumerate(order):
@@ -254,18 +254,19 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
             kp[new, part], conf[new, part], world[new, part] = (tracks.keypoints[p, part], tracks.confidence[p, part],
                                                                tracks.world[p, part])
             observed[new, part] = True
+            new_desc[new, part] = desc[p, part]
             owners.append(p)
         joined += int(sum(a != b for a, b in zip(owners[:-1], owners[1:])))
     stats["tracks_out"] = Pn
     stats["joined_across_tracks"] = joined
     out = PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap))
-    stats["swapped_frames"] = _swap_contact_frames(frames, out, config) if config.cut_at_contacts else 0
+    stats["swapped_frames"] = _swap_contact_frames(out, new_desc, config) if config.cut_at_contacts else 0
     return out, stats
 
 
-def _swap_contact_frames(frames, tracks: PersonTracks, config: ReidConfig) -> int:
-    """Exchange two tracks' observations in contact frames where each fits the other better (in place)."""
-    desc = appearance_descriptors(frames, tracks, config)
+def _swap_contact_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidConfig) -> int:
+    """Exchange two tracks' observations in contact frames where each fits the other better (in
+    place). desc: (P, T, D) appearance of the tracks' observations."""
     P = tracks.n_people
     boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
     means = [_mean_desc(desc[p], np.flatnonzero(tracks.observed[p])) for p in range(P)]

@@ -15,8 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .._checks import as_frames
 from .boxes import box_iou, keypoint_boxes
-from .detect import DetectionConfig, _mp_image, _people
-from .pose_bundle import ensure_pose_bundle
+from .detect import DetectionConfig, _landmarker, _mp_image, _people, square_crop
 from .track import PersonTracks
 
 __all__ = ["SilhouetteConfig", "Silhouettes", "person_silhouettes"]
@@ -46,13 +45,8 @@ class Silhouettes:
         self.mask, self.box, self.ok = mask, box, ok
 
 
-def _landmarker():
-    from mediapipe.tasks.python import BaseOptions, vision
-
-    options = vision.PoseLandmarkerOptions(base_options=BaseOptions(model_asset_path=str(ensure_pose_bundle())),
-                                           running_mode=vision.RunningMode.IMAGE, num_poses=1,
-                                           output_segmentation_masks=True)
-    return vision.PoseLandmarker.create_from_options(options)
+#: The mask re-runs use mediapipe's default confidences (what the silhouette term was measured with).
+_MASK_CONFIDENCE = dict(min_detection_confidence=0.5, min_presence_confidence=0.5, min_tracking_confidence=0.5)
 
 
 def person_silhouettes(frames, tracks: PersonTracks, detection: DetectionConfig | None = None,
@@ -66,9 +60,8 @@ def person_silhouettes(frames, tracks: PersonTracks, detection: DetectionConfig 
     out = Silhouettes(np.zeros((P, T, S, S), np.float32), np.full((P, T, 4), np.nan, np.float32), np.zeros((P, T), bool))
     if not config.enabled or P == 0:
         return out
-    _, H, W, _ = frames.shape
     boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
-    with _landmarker() as landmarker:
+    with _landmarker(detection.model_copy(update=_MASK_CONFIDENCE), video_mode=False, num_poses=1, masks=True) as landmarker:
         for t in range(T):
             people = np.flatnonzero(tracks.observed[:, t] & np.isfinite(boxes[:, t]).all(-1))
             if not len(people):
@@ -78,18 +71,12 @@ def person_silhouettes(frames, tracks: PersonTracks, detection: DetectionConfig 
                 others = [q for q in people if q != p]
                 if others and (box_iou(boxes[others, t], boxes[p, t][None]) > config.max_contact_iou).any():
                     continue
-                x0, y0, x1, y1 = boxes[p, t]
-                size = int(round(max(x1 - x0, y1 - y0, 8.0) * config.crop_scale))
-                left, top = int(round((x0 + x1 - size) / 2)), int(round((y0 + y1 - size) / 2))
-                sx0, sy0, sx1, sy1 = max(left, 0), max(top, 0), min(left + size, W), min(top + size, H)
-                if sx1 <= sx0 or sy1 <= sy0:
-                    continue
-                if frame is None:
+                if frame is None:  # read once, only if someone in it needs a mask
                     frame = np.asarray(frames[t])
-                crop = np.zeros((size, size, 3), np.uint8)
-                crop[sy0 - top:sy1 - top, sx0 - left:sx1 - left] = frame[sy0:sy1, sx0:sx1]
-                side = detection.crop_side
-                crop = cv2.resize(crop, (side, side), interpolation=cv2.INTER_AREA if size > side else cv2.INTER_LINEAR)
+                square = square_crop(frame, boxes[p, t], config.crop_scale, detection.crop_side)
+                if square is None:
+                    continue
+                crop, left, top, size = square
                 result = landmarker.detect(_mp_image(crop))
                 found = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
                 if not found or not result.segmentation_masks:

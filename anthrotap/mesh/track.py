@@ -58,8 +58,9 @@ class PersonTracks:
         return self.observed | self.bridged
 
 
-def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight, mirror: bool = True) -> np.ndarray:
-    """(A, B) cost between A predicted people and B detections.
+def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight, with_mirrored: bool = False):
+    """(A, B) cost between A predicted people and B detections (and, if ``with_mirrored``, an
+    (A, B) bool: the mirrored labelling gave the keypoint term).
 
     The keypoint term is the smaller of the detection as labelled and mirrored left-right
     (33 BlazePose landmarks): the detector swaps left and right for runs of frames, which must
@@ -67,7 +68,7 @@ def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight, 
     """
     diag = np.hypot(pred_box[:, 2] - pred_box[:, 0], pred_box[:, 3] - pred_box[:, 1])
     means = []
-    flips = [None, BLAZEPOSE_FLIP] if mirror and det_kp.shape[-2] == len(BLAZEPOSE_FLIP) else [None]
+    flips = [None, BLAZEPOSE_FLIP] if det_kp.shape[-2] == len(BLAZEPOSE_FLIP) else [None]
     for perm in flips:
         kp, ok = (det_kp, det_ok) if perm is None else (det_kp[..., perm, :], det_ok[..., perm])
         both = pred_ok[:, None] & ok[None]  # (A, B, K)
@@ -75,7 +76,8 @@ def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight, 
         n = both.sum(-1)
         with np.errstate(all="ignore"):
             means.append(np.where(n >= 3, (dist * both).sum(-1) / n / np.maximum(diag, 1.0)[:, None], _BIG))
-    return np.minimum.reduce(means) + iou_weight * (1 - box_iou(pred_box[:, None], det_box[None]))
+    cost = np.minimum.reduce(means) + iou_weight * (1 - box_iou(pred_box[:, None], det_box[None]))
+    return (cost, means[-1] < means[0]) if with_mirrored else cost
 
 
 def _merge_duplicates(kp, ok, conf, boxes, threshold) -> list[int]:
@@ -117,19 +119,14 @@ def track_people(detections: Detections, config: TrackingConfig | None = None) -
             pred_kp = np.stack([tr["kp"] + tr["vel"] * (t - tr["last_t"]) for tr in live])
             pred_ok = np.stack([tr["ok"] for tr in live])
             pred_box = np.stack([tr["box"] + np.tile(tr["vel_c"], 2) * (t - tr["last_t"]) for tr in live])
-            cost = _pair_cost(pred_kp, pred_ok, pred_box, kp[valid], ok[valid], boxes[valid], config.iou_weight)
+            cost, mirrored = _pair_cost(pred_kp, pred_ok, pred_box, kp[valid], ok[valid], boxes[valid],
+                                        config.iou_weight, with_mirrored=True)
             rows, cols = linear_sum_assignment(np.minimum(cost, _BIG))
             for r, c in zip(rows, cols):
                 if cost[r, c] <= config.max_cost:
                     m_kp, m_ok = kp[valid[c]], ok[valid[c]]
-                    if len(m_kp) == len(BLAZEPOSE_FLIP):  # follow the labelling that matched (prediction only)
-                        as_is = _pair_cost(pred_kp[r:r + 1], pred_ok[r:r + 1], pred_box[r:r + 1], m_kp[None, :],
-                                           m_ok[None], boxes[valid[c]][None], 0.0, mirror=False)[0, 0]
-                        flipped = _pair_cost(pred_kp[r:r + 1], pred_ok[r:r + 1], pred_box[r:r + 1],
-                                             m_kp[None, BLAZEPOSE_FLIP], m_ok[None, BLAZEPOSE_FLIP],
-                                             boxes[valid[c]][None], 0.0, mirror=False)[0, 0]
-                        if flipped < as_is:
-                            m_kp, m_ok = m_kp[BLAZEPOSE_FLIP], m_ok[BLAZEPOSE_FLIP]
+                    if mirrored[r, c]:  # follow the labelling that matched (prediction only)
+                        m_kp, m_ok = m_kp[BLAZEPOSE_FLIP], m_ok[BLAZEPOSE_FLIP]
                     _update(live[r], t, valid[c], m_kp, m_ok, boxes[valid[c]])
                     matched_det.add(valid[c])
         for m in valid:
