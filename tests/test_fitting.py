@@ -36,6 +36,34 @@ def test_fast_keypoints_equal_the_full_mesh_regressor(body, keypoint_model, rng)
     np.testing.assert_allclose(fast, reference, atol=5e-5)  # metres; float32 sums in another order
 
 
+def test_pruned_chain_equals_the_full_chain(body, keypoint_model, rng):
+    """Posing only the fitted bones through the pruned chain gives the keypoints (and silhouette
+    vertices) of Anny's own 104-bone chain with the other bones at rest; the caller's bone order
+    is kept; a full-length pose is refused."""
+    from anthrotap.mesh.fit import POSE_STD
+
+    bones = [body.bone_index(b) for b in POSE_STD][::-1]  # not in chain order
+    B = 4
+    sub = (rng.normal(size=(B, len(bones), 3)) * 0.5).astype(np.float32)
+    pose = np.zeros((B, body.n_bones, 3), np.float32)
+    pose[:, bones] = sub
+    phen = torch.from_numpy(rng.uniform(0.1, 0.9, (B, 6)).astype(np.float32))
+    orient = torch.from_numpy(rng.normal(size=(B, 3)).astype(np.float32))
+    ids = np.arange(0, body.n_vertices, 997)
+    for full, pruned in ((keypoint_model, KeypointModel(body, active_bones=bones)),
+                         (KeypointModel.for_vertices(body, ids), KeypointModel.for_vertices(body, ids, active_bones=bones))):
+        c, r = full.shape_coefficients(phen)
+        cp, rp = pruned.shape_coefficients(phen)
+        assert cp.shape[2] == len(bones) + 1 < c.shape[2]
+        expected = full.keypoints(torch.from_numpy(pose), c, r, orient).numpy()
+        got = pruned.keypoints(torch.from_numpy(sub), cp, rp, orient).numpy()
+        np.testing.assert_allclose(got, expected, atol=5e-6)  # metres
+    with pytest.raises(ValueError, match="active bones"):
+        pruned.keypoints(torch.from_numpy(pose), cp, rp, orient)
+    with pytest.raises(ValueError, match="active_bones"):
+        KeypointModel(body, active_bones=[0, 1])
+
+
 def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
     kp = keypoint_model.from_vertices(body.rest_vertices[None])[0]
     names = keypoint_model.names

@@ -152,14 +152,15 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
     wl = as_array(world, "world", "P,T,K,3", dims={"P": P, "T": T, "K": Kn})
     observed = as_array(observed, "observed", "P,T", dims={"P": P, "T": T}, dtype=bool)
     span = as_array(span, "span", "P,T", dims={"P": P, "T": T}, dtype=bool) | observed
-    model = KeypointModel(body)
+    active = [body.bone_index(b) for b in POSE_STD]  # the pruned chain: only these bones are posed
+    model = KeypointModel(body, active_bones=active)
     sil = None
     if silhouettes is not None and silhouettes.ok.any() and (silhouette_config is None or silhouette_config.enabled):
         from .silhouette import SilhouetteConfig
 
         sil_cfg = silhouette_config or SilhouetteConfig()
         ids = _silhouette_vertices(body, sil_cfg.vertices)
-        sil = (silhouettes, sil_cfg, KeypointModel.for_vertices(body, ids))
+        sil = (silhouettes, sil_cfg, KeypointModel.for_vertices(body, ids, active_bones=active))
     J = body.n_bones
     out = BodyFit(np.zeros((P, T, J, 3), np.float32), np.full((P, 6), 0.5, np.float32),
                   np.zeros((P, T, 3), np.float32), np.zeros((P, T, 3), np.float32), np.zeros((P, T), bool),
@@ -223,12 +224,12 @@ def _silhouette_terms(sil, rp, rt, height) -> "_SilhouetteTerms | None":
                             torch.as_tensor(rows), t(height[rows]), vmodel, cfg)
 
 
-def _silhouette_loss(terms, pose_full, coeffs_v, rbp, transl, R, Kt, huber: float) -> torch.Tensor:
+def _silhouette_loss(terms, pose, coeffs_v, rbp, transl, R, Kt, huber: float) -> torch.Tensor:
     """Silhouette loss summed over the rows with masks (per cent of the box height, Huber): projected
     vertices outside the mask (distance to it) + mask outline points farther from the nearest
     projected vertex than the vertices' own spacing."""
     dt, squares, pts, valid, rows, h, vmodel, cfg = terms  # a _SilhouetteTerms
-    verts = vmodel.keypoints(pose_full[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
+    verts = vmodel.keypoints(pose[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
     z = verts[..., 2].clamp(min=1e-3)
     xy = torch.stack([Kt[0] * verts[..., 0] / z + Kt[2], Kt[1] * verts[..., 1] / z + Kt[3]], -1)  # (n, Vs, 2)
     # grid_sample's CPU backward writes out of bounds for NaN coordinates (a segfault): keep the
@@ -268,7 +269,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     # rest keypoints of the mean shape, hip-centred
     with torch.no_grad():
         coeffs0, rbp0 = model.shape_coefficients(torch.full((1, 6), 0.5))
-        rest = model.keypoints(torch.zeros(1, J, 3), coeffs0, rbp0)[0].numpy()
+        rest = model.keypoints(torch.zeros(1, len(bones), 3), coeffs0, rbp0)[0].numpy()
     rest_hip = rest[list(_HIPS)].mean(0)
     rest_c = rest - rest_hip
     # initial orientation and root position per row (observed), interpolated in gaps
@@ -315,7 +316,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     opt = torch.optim.Adam([pose, delta, hip], lr=config.learning_rate)
     def start_loss():
         R = _exp(delta) @ R_start
-        kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs0, rbp0, transl=transl_of(R, hip), global_rotation=R)
+        kp3 = model.keypoints(pose, coeffs0, rbp0, transl=transl_of(R, hip), global_rotation=R)
         return data_loss(kp3, idx2) + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum((1, 2))
 
     for _ in range(config.start_iterations):
@@ -355,11 +356,11 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
                 coeffs_v = coeffs_v.detach() if coeffs_v is not None else None
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
-        kp3 = model.keypoints(_full_pose(pose, bones, J), coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
+        kp3 = model.keypoints(pose, coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
         loss = data_loss(kp3, all_rows).sum()
         if sil_terms is not None and it >= sil_terms.config.start * config.iterations:
             srows = sil_terms.rows
-            loss = loss + _silhouette_loss(sil_terms, _full_pose(pose, bones, J), coeffs_v[track_t[srows]],
+            loss = loss + _silhouette_loss(sil_terms, pose, coeffs_v[track_t[srows]],
                                            rbp[track_t[srows]], transl, R, Kt, config.huber_2d)
         loss = loss + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum()
         loss = loss + config.weight_shape_prior * (((phen - 0.5) / 0.25) ** 2).sum()
@@ -377,7 +378,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         full = _full_pose(pose, bones, J)
-        kp3 = model.keypoints(full, coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R).numpy()
+        kp3 = model.keypoints(pose, coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R).numpy()
         orient = _log(R).numpy()
     proj = np.stack([K.fx * kp3[..., 0] / kp3[..., 2] + K.cx, K.fy * kp3[..., 1] / kp3[..., 2] + K.cy], -1)
     confident = c2d >= config.min_confidence

@@ -5,6 +5,16 @@ linear blend skinning moves each vertex by a weighted sum of bone transforms,
 x_v = sum_j A_vj T_j [r_v; 1]. So k = sum_j T_j c_kj with c_kj = sum_v W_kv A_vj [r_v; 1]:
 per shape, the (K, J, 4) coefficients c are computed once from the few hundred rest vertices the
 regressor touches, and each pose needs only the bone transforms. The fitting loop uses this.
+
+**Pruned chain** (``active_bones``): the fit poses 35 of Anny's 104 bones; the others stay at their
+reference pose. A bone j that is not posed moves rigidly with its nearest posed ancestor a (or the
+root): with W the posed bone poses and T = W P^-1 the skinning transforms (W0, T0 at zero pose),
+T_j = W_a W0_a^-1 T0_j, so its coefficients fold into a's: c'_a = W0_a^-1 sum_j T0_j c_j over the
+bones j carried by a (a itself included), and k = sum_a W_a c'_a over posed bones only. The posed
+bones form a smaller chain, W_c = W_a E_c D'_c with the per-shape constant E_c = W0_a^-1 W0_c and
+D'_c = U_c^T D_c U_c (the delta rotation D_c in Anny's 'local-ref' axes, U_c the reference
+orientation). Exact (the same numbers up to float32 rounding) and ~3x cheaper per step than
+Anny's 104-bone chain.
 """
 
 import numpy as np
@@ -26,7 +36,7 @@ class KeypointModel:
         :data:`anthrotap.mesh.landmarks.FIT_NAMES`)
     """
 
-    def __init__(self, body: BodyModel, names=FIT_NAMES, weights=None):
+    def __init__(self, body: BodyModel, names=FIT_NAMES, weights=None, active_bones=None):
         import anny
 
         self.body = body
@@ -49,14 +59,46 @@ class KeypointModel:
         self._n_bones = body.n_bones
         self._regressor_weights = weights
         self._to_camera = torch.tensor(ANNY_TO_CAMERA, dtype=torch.float32)
+        self.active_bones = None if active_bones is None else tuple(int(b) for b in active_bones)
+        if self.active_bones is not None:
+            self._prune(model)
+
+    def _prune(self, model) -> None:
+        """Index tables of the pruned chain (see the module docstring)."""
+        parents = [-1] + [int(p) for p in model.kinematic_chain_indices[3, 1:]]
+        active = set(self.active_bones)
+        if 0 in active or len(active) != len(self.active_bones) or not active <= set(range(1, self._n_bones)):
+            raise ValueError(f"active_bones: distinct bone indices in 1..{self._n_bones - 1} (not the root)")
+
+        def depth(b):
+            return 0 if b == 0 else 1 + depth(parents[b])
+
+        kept = [0] + sorted(active, key=lambda b: (depth(b), b))  # parents before children
+        slot = {b: i for i, b in enumerate(kept)}
+
+        def carrier(b):  # nearest kept bone at or above b
+            while b not in slot:
+                b = parents[b]
+            return b
+
+        self._kept = torch.tensor(kept)
+        self._kept_parent = torch.tensor([0] + [slot[carrier(parents[b])] for b in kept[1:]])  # slot of a(c)
+        self._carrier = torch.tensor([slot[carrier(b)] for b in range(self._n_bones)])  # bone -> slot
+        # depth levels of the pruned chain (slots whose carrier-parent lies in an earlier level)
+        level_of = [0] * len(kept)
+        for i in range(1, len(kept)):
+            level_of[i] = level_of[int(self._kept_parent[i])] + 1
+        self._levels = [torch.tensor([i for i in range(len(kept)) if level_of[i] == lv]) for lv in range(1, max(level_of) + 1)]
+        self._ref_orient = model.reference_bone_orientations.to(torch.float32)[self._kept[1:]]  # (A, 3, 3)
+        self._input_order = torch.tensor([self.active_bones.index(b) for b in kept[1:]])  # caller's order -> slots
 
     @classmethod
-    def for_vertices(cls, body: BodyModel, vertex_ids) -> "KeypointModel":
+    def for_vertices(cls, body: BodyModel, vertex_ids, active_bones=None) -> "KeypointModel":
         """The same fast path for a subset of mesh vertices (camera-frame positions, (B, len(ids), 3))."""
         ids = np.asarray(vertex_ids, np.int64)
         weights = np.zeros((len(ids), body.n_vertices), np.float32)
         weights[np.arange(len(ids)), ids] = 1.0
-        return cls(body, weights=weights)
+        return cls(body, weights=weights, active_bones=active_bones)
 
     @property
     def n_keypoints(self) -> int:
@@ -71,8 +113,9 @@ class KeypointModel:
 
         Returns
         -------
-        coeffs : (S, K, J, 4) the c_kj above
-        rest_bone_poses : (S, J, 4, 4)
+        coeffs : (S, K, J, 4) the c_kj above; with ``active_bones``, (S, K, A + 1, 4) folded onto
+            the root and the A posed bones
+        rest_bone_poses : (S, J, 4, 4); with ``active_bones``, the chain constants E (S, A + 1, 4, 4)
         """
         model = self.body.anny
         S = phenotype.shape[0]
@@ -85,7 +128,23 @@ class KeypointModel:
         contrib = self._entry_weight[None, :, :, None] * homogeneous[:, self._entry_vertex][:, None]  # (S, K, M, 4)
         coeffs = torch.zeros(S, self.n_keypoints, self._n_bones, 4, dtype=contrib.dtype)
         coeffs = coeffs.index_add(2, self._entry_bone, contrib)
-        return coeffs, rest["rest_bone_poses"]
+        if self.active_bones is None:
+            return coeffs, rest["rest_bone_poses"]
+        return self._fold(coeffs, rest["rest_bone_poses"])
+
+    def _fold(self, coeffs, rest_bone_poses):
+        """Full-chain coefficients -> pruned ones and the chain constants (module docstring)."""
+        S, J = rest_bone_poses.shape[:2]
+        zero = torch.eye(4, dtype=torch.float32).repeat(S, J, 1, 1)
+        T0, W0 = self.body.anny.get_bone_transforms(zero, rest_bone_poses)  # (S, J, 4, 4) each
+        carried = torch.einsum("sjrc,skjc->skjr", T0, coeffs)  # T0_j c_kj, (S, K, J, 4)
+        n_kept = len(self._kept)
+        summed = torch.zeros(S, coeffs.shape[1], n_kept, 4, dtype=coeffs.dtype).index_add(2, self._carrier, carried)
+        W0_inv = torch.linalg.inv(W0[:, self._kept])  # (S, A + 1, 4, 4)
+        folded = torch.einsum("sarc,skac->skar", W0_inv, summed)
+        E = W0_inv[:, self._kept_parent] @ W0[:, self._kept]  # (S, A + 1, 4, 4); slot 0: the root's own W0
+        E[:, 0] = W0[:, 0]
+        return folded, E
 
     def keypoints(self, body_pose, coeffs, rest_bone_poses, global_orient=None, transl=None,
                   global_rotation=None) -> torch.Tensor:
@@ -93,7 +152,8 @@ class KeypointModel:
 
         Parameters
         ----------
-        body_pose : (B, J, 3) axis-angle per bone (entry 0 ignored), as :class:`BodyModel`
+        body_pose : (B, J, 3) axis-angle per bone (entry 0 ignored), as :class:`BodyModel`; with
+            ``active_bones``, (B, A, 3) for those bones in the order given (the others at rest)
         coeffs, rest_bone_poses : from :meth:`shape_coefficients`, already indexed to (B, ...)
             or with a leading 1 to broadcast
         global_orient : (B, 3) axis-angle, camera frame; transl : (B, 3) metres
@@ -104,9 +164,12 @@ class KeypointModel:
         keypoints : (B, K, 3) float32 camera frame (x right, y down, z forward)
         """
         B, J, _ = body_pose.shape
-        pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
-        pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
-        transforms, _ = self.body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
+        if self.active_bones is not None:
+            transforms = self._pruned_poses(body_pose, rest_bone_poses.expand(B, -1, -1, -1))
+        else:
+            pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
+            pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
+            transforms, _ = self.body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
         kp = torch.einsum("bjrc,bkjc->bkr", transforms[:, :, :3, :], coeffs.expand(B, -1, -1, -1))
         kp = kp @ self._to_camera.T
         if global_orient is not None:
@@ -116,6 +179,21 @@ class KeypointModel:
         if transl is not None:
             kp = kp + transl[:, None]
         return kp
+
+    def _pruned_poses(self, active_pose, E):
+        """(B, A, 3) axis-angle of the active bones, E (B, A + 1, 4, 4) -> posed bone poses W
+        (B, A + 1, 4, 4) of the root and the active bones (in ``_kept`` order)."""
+        B, A, _ = active_pose.shape
+        if A != len(self._kept) - 1:
+            raise ValueError(f"body_pose: expected (B, {len(self._kept) - 1}, 3) for the active bones, got "
+                             f"{tuple(active_pose.shape)}")
+        U = self._ref_orient
+        D = U.transpose(-1, -2) @ _rotvec_to_matrix(active_pose[:, self._input_order]) @ U  # 'local-ref' axes
+        local = torch.cat([E[:, 1:, :, :3] @ D, E[:, 1:, :, 3:]], -1)  # E_c D'_c, (B, A, 4, 4)
+        W = torch.cat([E[:, :1], local], 1)
+        for level in self._levels:  # slots of one depth of the pruned chain, parents already posed
+            W = W.index_copy(1, level, W[:, self._kept_parent[level]] @ local[:, level - 1])
+        return W
 
     def from_vertices(self, vertices) -> np.ndarray:
         """(B, V, 3) posed vertices -> (B, K, 3) keypoints by the full regressor (reference path)."""
