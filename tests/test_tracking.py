@@ -102,7 +102,7 @@ def test_partial_tile_detection_of_a_found_person_is_a_duplicate():
     c = np.ones(33, np.float32)
     w = np.zeros((33, 3), np.float32)
     found = _new_people([(whole, c, w)], [(part, c, w), (other, c, w)])
-    assert len(found) == 1 and np.array_equal(found[0][0], other)
+    assert found == [1]  # the index of `other`
 
 
 def test_tile_levels_cover_the_frame_with_smaller_windows():

@@ -6,8 +6,12 @@ given (x right, y down, pixel centres at integer coordinates), a per-landmark co
 axes: x right, y down, z away from the camera). Arrays are padded to the most people seen in any
 frame; ``count[t]`` says how many entries of frame t are real.
 
-Small people are often missed by the full-frame detector; :func:`detect_in_crops` re-runs the
+Small people are often missed by the full-frame detector; :class:`CropDetector` re-runs the
 landmark model on given boxes (predicted from a person's track) at a larger scale.
+
+With ``masks=True`` every run (full frame, tiles, crops) also keeps BlazePose's segmentation
+mask of each person it finds, cropped to a square around the person (:class:`MaskPool`): the
+silhouettes of the fit then cost no extra model runs.
 """
 
 import warnings
@@ -20,10 +24,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .._checks import as_frames
 from .._process import worker_threads
-from .boxes import box_overlap, keypoint_boxes
+from .boxes import box_iou, box_overlap, keypoint_boxes
 from .pose_bundle import ensure_pose_bundle
 
-__all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector"]
+__all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "MaskPool"]
 
 N_LANDMARKS = 33
 # mediapipe's result parsing calls a deprecated protobuf API on every frame
@@ -57,6 +61,7 @@ class Detections:
     confidence: np.ndarray  #: (T, M, 33) float32 in [0, 1], 0 in padding
     world: np.ndarray  #: (T, M, 33, 3) float32 metres, hip-centred, NaN in padding
     count: np.ndarray  #: (T,) int64 people detected in frame t
+    masks: "MaskPool | None" = None  #: segmentation masks of the people found (``masks=True``)
 
     @property
     def n_frames(self) -> int:
@@ -73,6 +78,66 @@ class Detections:
             for m, (xy, c, w) in enumerate(people):
                 kp[t, m], conf[t, m], world[t, m] = xy, c, w
         return cls(kp, conf, world, np.array([len(f) for f in per_frame], np.int64))
+
+
+class MaskPool:
+    """Segmentation masks of the people found in each frame, each over a square around the person.
+
+    Per frame t, a list of entries (box (4,) x0, y0, x1, y1 of the person's landmarks, square (4,)
+    x0, y0, x1, y1 of the mask's square, mask (S, S) uint8, 255 = person), frame pixels; mask
+    pixel (i, j) covers frame point x0 + (j + 0.5) size / S - 0.5 (size = x1 - x0), likewise y.
+    Threads may add entries concurrently (list appends).
+    """
+
+    def __init__(self, side: int = 64, scale: float = 1.3):
+        self.side, self.scale = int(side), float(scale)
+        self.entries: dict[int, list] = {}
+
+    def add(self, t: int, person, mask: np.ndarray, mask_to_frame: tuple[float, float, float]) -> None:
+        """Keep the mask of one found person.
+
+        person : (xy (33, 2) px, confidence (33,), world) as found, frame pixels
+        mask : (h, w) float in [0, 1], the model's mask over its input image
+        mask_to_frame : (k, ox, oy): frame xy = (mask xy + 0.5) / k - 0.5 + (ox, oy)
+        """
+        box = keypoint_boxes(person[0], person[1])
+        if not np.isfinite(box).all():
+            return
+        x0, y0, x1, y1 = (float(v) for v in box)
+        size = max(x1 - x0, y1 - y0, 8.0) * self.scale
+        left, top = (x0 + x1 - size) / 2, (y0 + y1 - size) / 2
+        k, ox, oy = mask_to_frame
+        S = self.side
+        # destination pixel u covers frame x = left + (u + 0.5) size / S - 0.5, i.e. mask
+        # x = (frame x - ox + 0.5) k - 0.5: an affine map from the square to the mask
+        a = size / S * k
+        M = np.array([[a, 0, (left + 0.5 * size / S - ox) * k - 0.5],
+                      [0, a, (top + 0.5 * size / S - oy) * k - 0.5]], np.float64)
+        out = cv2.warpAffine(np.asarray(mask, np.float32), M, (S, S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        square = np.array([left, top, left + size, top + size], np.float32)
+        self.entries.setdefault(int(t), []).append((box.astype(np.float32), square,
+                                                    np.clip(out * 255 + 0.5, 0, 255).astype(np.uint8)))
+
+    def best(self, t: int, box, min_iou: float):
+        """(square (4,), mask (S, S) float32 in [0, 1]) of the entry of frame t whose person box
+        overlaps ``box`` most (IoU >= ``min_iou``), or None."""
+        found = self.entries.get(int(t), [])
+        if not found:
+            return None
+        ious = box_iou(np.stack([b for b, _, _ in found]), np.asarray(box, np.float32)[None])
+        i = int(np.argmax(ious))
+        if not ious[i] >= min_iou:
+            return None
+        return found[i][1], found[i][2].astype(np.float32) / 255.0
+
+
+def _add_masks(pool: "MaskPool | None", t: int, result, people: list, mask_to_frame) -> None:
+    """Masks of a mediapipe result into the pool (one per person found, in result order)."""
+    if pool is None or not result.segmentation_masks:
+        return
+    for person, mask in zip(people, result.segmentation_masks):
+        pool.add(t, person, mask.numpy_view(), mask_to_frame)
 
 
 def _landmarker(config: DetectionConfig, video_mode: bool, num_poses: int, masks: bool = False):
@@ -112,17 +177,18 @@ def _people(result, scale_xy: np.ndarray, offset_xy: np.ndarray) -> list:
     return people
 
 
-def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> Detections:
+def detect_people(frames, fps: float, config: DetectionConfig | None = None, masks: "MaskPool | None" = None) -> Detections:
     """Detect people and landmarks in every frame (mediapipe VIDEO mode, which also tracks).
 
     Parameters
     ----------
     frames : (T, H, W, 3) uint8 RGB
     fps : frame rate (timestamps for the VIDEO running mode)
+    masks : a pool that gets the segmentation mask of every person found (or None: no masks)
 
     Returns
     -------
-    Detections with keypoints in pixels of ``frames``.
+    Detections with keypoints in pixels of ``frames`` (``masks`` set to the pool).
     """
     config = config or DetectionConfig()
     frames = as_frames(frames)
@@ -136,22 +202,32 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None) -> 
     # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
     pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
     try:
-        searched = pool.submit(_tile_candidates, frames, tile_frames, tiles, config) if pool else None
+        searched = pool.submit(_tile_candidates, frames, tile_frames, tiles, config, masks is not None) if pool else None
         per_frame = []
-        with _landmarker(config, video_mode=True, num_poses=config.num_poses) as landmarker:
+        with _landmarker(config, video_mode=True, num_poses=config.num_poses, masks=masks is not None) as landmarker:
             for t in range(T):
                 full = frames[t]
-                frame = full if scale == 1.0 else cv2.resize(
-                    full, (max(1, round(W * scale)), max(1, round(H * scale))), interpolation=cv2.INTER_AREA)
+                size = (max(1, round(W * scale)), max(1, round(H * scale)))
+                frame = full if scale == 1.0 else cv2.resize(full, size, interpolation=cv2.INTER_AREA)
                 result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
                 per_frame.append(_people(result, np.array([W, H], np.float64), np.zeros(2)))
-        candidates = searched.result() if searched else _tile_candidates(frames, tile_frames, tiles, config)
+                _add_masks(masks, t, result, per_frame[-1], (size[0] / W, 0.0, 0.0))
+        candidates = searched.result() if searched else _tile_candidates(frames, tile_frames, tiles, config,
+                                                                          masks is not None)
     finally:
         if pool:
             pool.shutdown()
     for t, found in candidates.items():
-        per_frame[t] += _new_people(per_frame[t], found)
-    return Detections.from_lists(per_frame)
+        found, found_masks = found
+        new = _new_people(per_frame[t], found)
+        per_frame[t] += [found[i] for i in new]
+        if masks is not None:
+            for i in new:
+                if found_masks[i] is not None:
+                    masks.add(t, found[i], *found_masks[i])
+    detections = Detections.from_lists(per_frame)
+    detections.masks = masks
+    return detections
 
 
 def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]:
@@ -172,14 +248,15 @@ def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]
     return out
 
 
-def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig) -> dict[int, list]:
-    """Frame index -> people found in its tiles (tile order), in pixels of the frame."""
+def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False) -> dict:
+    """Frame index -> (people found in its tiles (tile order), in pixels of the frame; per person
+    (mask (h, w) float32, mask-to-frame map) or None without masks)."""
     out = {}
     if not tile_frames:  # no model to load
         return out
-    with _landmarker(config, video_mode=False, num_poses=config.num_poses) as still:
+    with _landmarker(config, video_mode=False, num_poses=config.num_poses, masks=masks) as still:
         for t in tile_frames:
-            frame, found = frames[t], []
+            frame, found, sources = frames[t], [], []
             full = min(frame.shape[:2])
             for left, top, side in tiles:
                 if side < full and t % config.small_tile_every:  # small tiles: every small_tile_every-th frame
@@ -189,14 +266,21 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
                 tile = frame[top:top + side, left:left + side]
                 if side > config.max_side:
                     tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
-                found += _people(still.detect(_mp_image(tile)), np.array([side, side], np.float64),
-                                 np.array([left, top], np.float64))
-            out[t] = found
+                result = still.detect(_mp_image(tile))
+                people = _people(result, np.array([side, side], np.float64), np.array([left, top], np.float64))
+                found += people
+                if masks and result.segmentation_masks:  # person i's mask is mask i (a copy: the result goes)
+                    k = tile.shape[1] / side
+                    sources += [(np.array(m.numpy_view(), np.float32), (k, float(left), float(top)))
+                                for m in result.segmentation_masks[:len(people)]]
+                else:
+                    sources += [None] * len(people)
+            out[t] = (found, sources)
     return out
 
 
-def _new_people(found, candidates) -> list:
-    """Tile candidates that are nobody found so far, taken most complete first.
+def _new_people(found, candidates) -> list[int]:
+    """Indices of the tile candidates that are nobody found so far, taken most complete first.
 
     A person cut by a tile edge gives a partial box inside the whole one, so a candidate is a
     duplicate when most of the smaller of the two boxes lies in the other (intersection over the
@@ -210,7 +294,7 @@ def _new_people(found, candidates) -> list:
         box = keypoint_boxes(xy, c)
         if np.isfinite(box).all() and all(box_overlap(box, b) < 0.5 for b in boxes):
             boxes.append(box)
-            extra.append((xy, c, w))
+            extra.append(i)
     return extra
 
 
@@ -240,14 +324,15 @@ class CropDetector:
     Use as a context manager; :meth:`detect` takes one box at a time.
     """
 
-    def __init__(self, frames, config: DetectionConfig | None = None):
+    def __init__(self, frames, config: DetectionConfig | None = None, masks: "MaskPool | None" = None):
         self.config = config or DetectionConfig()
         self.frames = as_frames(frames)
         self.crops_run = 0
+        self.masks = masks
         self._landmarker = None
 
     def __enter__(self) -> "CropDetector":
-        self._landmarker = _landmarker(self.config, video_mode=False, num_poses=1)
+        self._landmarker = _landmarker(self.config, video_mode=False, num_poses=1, masks=self.masks is not None)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -256,13 +341,16 @@ class CropDetector:
     def detect(self, t: int, box):
         """Find one person in frame t near ``box`` (4,) x0, y0, x1, y1 pixels.
 
-        Returns None or (xy (33, 2) px, confidence (33,), world (33, 3)) in pixels of the frames.
+        Returns None or (xy (33, 2) px, confidence (33,), world (33, 3)) in pixels of the frames;
+        with a mask pool, the person's mask goes into it (whether or not the caller keeps the result:
+        the pool is searched by box).
         """
         square = square_crop(self.frames[t], box, self.config.crop_scale, self.config.crop_side)
         if square is None:
             return None
         crop, left, top, size = square
         self.crops_run += 1
-        people = _people(self._landmarker.detect(_mp_image(crop)), np.array([size, size], np.float64),
-                         np.array([left, top], np.float64))
+        result = self._landmarker.detect(_mp_image(crop))
+        people = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
+        _add_masks(self.masks, t, result, people, (self.config.crop_side / size, float(left), float(top)))
         return people[0] if people else None

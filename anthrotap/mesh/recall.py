@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .._process import worker_threads
 from .boxes import box_iou, keypoint_boxes
-from .detect import CropDetector, DetectionConfig
+from .detect import CropDetector, DetectionConfig, MaskPool
 from .track import PersonTracks, bridged_frames, predicted_boxes
 
 __all__ = ["RecallConfig", "recover_missed"]
@@ -53,7 +53,7 @@ def _taken(tracks: PersonTracks, p: int, t: int, box, min_iou: float) -> bool:
     return bool((box_iou(boxes, box[None]) >= min_iou).any())
 
 
-def _detect_crops(frames, detection: DetectionConfig, requests: list) -> tuple[list, int]:
+def _detect_crops(frames, detection: DetectionConfig, requests: list, masks: MaskPool | None = None) -> tuple[list, int]:
     """Run :meth:`CropDetector.detect` for each (t, box), spread over threads (one model each;
     mediapipe releases the GIL). Returns the results in request order and the crops run."""
     if not requests:  # no model to load
@@ -62,7 +62,7 @@ def _detect_crops(frames, detection: DetectionConfig, requests: list) -> tuple[l
     parts = [requests[i::n] for i in range(n)]
 
     def run(part):
-        with CropDetector(frames, detection) as crops:
+        with CropDetector(frames, detection, masks) as crops:
             return [crops.detect(t, box) for t, box in part], crops.crops_run
 
     if n == 1:
@@ -77,13 +77,14 @@ def _detect_crops(frames, detection: DetectionConfig, requests: list) -> tuple[l
 
 
 def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | None = None,
-                   config: RecallConfig | None = None) -> tuple[PersonTracks, dict]:
+                   config: RecallConfig | None = None, masks: MaskPool | None = None) -> tuple[PersonTracks, dict]:
     """Fill bridged gaps and extend track ends from crops.
 
     Parameters
     ----------
     frames : (T, H, W, 3) uint8 RGB, the frames the detections came from
     tracks : person tracks; modified copies are returned, the input is left alone
+    masks : a pool that gets the segmentation masks of the people the crops find (or None)
 
     Returns
     -------
@@ -100,10 +101,10 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     T = tracks.observed.shape[1]
     boxes = predicted_boxes(tracks)
     gaps = list(zip(*np.nonzero(tracks.bridged & np.isfinite(boxes).all(-1))))
-    found, stats["crops"] = _detect_crops(frames, detection, [(t, boxes[p, t]) for p, t in gaps])
+    found, stats["crops"] = _detect_crops(frames, detection, [(t, boxes[p, t]) for p, t in gaps], masks)
     for (p, t), person in zip(gaps, found):  # each gap frame is its own (p, t): order-free
         stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
-    with CropDetector(frames, detection) as crops:  # extending a track end goes frame by frame
+    with CropDetector(frames, detection, masks) as crops:  # extending a track end goes frame by frame
         for p in range(tracks.n_people):
             for step in (1, -1):
                 for _ in range(config.max_extend):

@@ -31,7 +31,7 @@ from .orientation import OrientationConfig, repair_left_right
 from .posed_vertices import PosedVertices, vertex_windows
 from .recall import RecallConfig, recover_missed
 from .reid import ReidConfig, relink_tracks
-from .silhouette import SilhouetteConfig, person_silhouettes
+from .silhouette import SilhouetteConfig, mask_pool, person_silhouettes
 from ..synth.oracle import OracleConfig
 from .track import PersonTracks, TrackingConfig, drop_short_tracks, track_people
 
@@ -206,15 +206,20 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
         return meshes_from_hmr(load_hmr_npz(config.precomputed_path), T, (H, W), config.smpl_model_path, body)
     K = intrinsics or Intrinsics.default(W, H)
     body = body or load_body_model()
-    det = detections if detections is not None else detect_people(frames, fps, config.detection)
+    # every detection run keeps its people's segmentation masks for the silhouette term
+    masks = mask_pool(config.silhouette) if config.silhouette.enabled and detections is None else None
+    det = detections if detections is not None else detect_people(frames, fps, config.detection, masks)
+    if masks is None and detections is not None and config.silhouette.enabled:
+        masks = detections.masks  # None: the silhouettes re-run the crops
     # short tracks are dropped only after crop re-runs: a person found by the tile search every
     # few frames becomes a full track once the crops fill in the frames between
     tracks = track_people(det, config.tracking.model_copy(update={"min_track_frames": 2}))
-    tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall)
+    tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall, masks)
     tracks, reid_stats = relink_tracks(frames, tracks, config.reid, config.recall.max_gap)
     tracks = drop_short_tracks(tracks, config.tracking.min_track_frames)
     tracks, orientation_stats = repair_left_right(tracks, config.orientation)
-    silhouettes = person_silhouettes(frames, tracks, config.detection, config.silhouette) if config.silhouette.enabled else None
+    silhouettes = person_silhouettes(frames, tracks, config.detection, config.silhouette, masks) \
+        if config.silhouette.enabled else None
     sel = BLAZEPOSE_TO_FIT
     fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
                      tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body, config.fitting,

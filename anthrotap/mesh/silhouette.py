@@ -2,11 +2,13 @@
 
 The landmark model also outputs a person segmentation mask. For every observed frame of a track
 that touches no other track (box IoU <= ``max_contact_iou``: where people overlap, a mask may
-hold both, and the parts of a person hidden behind another are outside their mask), the square
-crop around the person is re-run with masks on; the result is kept when its landmarks' box
-overlaps the track's (IoU >= ``min_iou``). Masks are stored at ``side`` x ``side`` over the crop
-square (its box in frame pixels beside it). :mod:`.fit` pulls the projected mesh into the mask
-and the mask onto the mesh.
+hold both, and the parts of a person hidden behind another are outside their mask), the mask is
+the one the detection runs kept (:class:`~anthrotap.mesh.detect.MaskPool`: full frame, tiles and
+crop re-runs all run with masks on, so this costs no extra model runs) whose person box overlaps
+the track's most (IoU >= ``min_iou``). Without a pool (detections made without masks), the square
+crop around the person is re-run with masks on instead. Masks are stored at ``side`` x ``side``
+over a square of ``crop_scale`` times the person's box (its box in frame pixels beside it).
+:mod:`.fit` pulls the projected mesh into the mask and the mask onto the mesh.
 """
 
 import cv2
@@ -15,10 +17,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .._checks import as_frames
 from .boxes import box_iou, keypoint_boxes
-from .detect import DetectionConfig, _landmarker, _mp_image, _people, square_crop
+from .detect import DetectionConfig, MaskPool, _landmarker, _mp_image, _people, square_crop
 from .track import PersonTracks
 
-__all__ = ["SilhouetteConfig", "Silhouettes", "person_silhouettes"]
+__all__ = ["SilhouetteConfig", "Silhouettes", "person_silhouettes", "mask_pool"]
 
 
 class SilhouetteConfig(BaseModel):
@@ -49,9 +51,28 @@ class Silhouettes:
 _MASK_CONFIDENCE = dict(min_detection_confidence=0.5, min_presence_confidence=0.5, min_tracking_confidence=0.5)
 
 
+def mask_pool(config: SilhouetteConfig | None = None) -> MaskPool:
+    """An empty pool for the detection runs, of this config's mask size and square."""
+    config = config or SilhouetteConfig()
+    return MaskPool(config.side, config.crop_scale)
+
+
+def _uncontacted(tracks: PersonTracks, boxes: np.ndarray, max_contact_iou: float):
+    """(p, t) of observed person-frames whose box overlaps no other observed track's more than
+    ``max_contact_iou``, frame by frame."""
+    for t in range(tracks.observed.shape[1]):
+        people = np.flatnonzero(tracks.observed[:, t] & np.isfinite(boxes[:, t]).all(-1))
+        for p in people:
+            others = [q for q in people if q != p]
+            if others and (box_iou(boxes[others, t], boxes[p, t][None]) > max_contact_iou).any():
+                continue
+            yield p, t
+
+
 def person_silhouettes(frames, tracks: PersonTracks, detection: DetectionConfig | None = None,
-                       config: SilhouetteConfig | None = None) -> Silhouettes:
-    """Segmentation masks of every observed, uncontacted person-frame (see the module docs)."""
+                       config: SilhouetteConfig | None = None, masks: MaskPool | None = None) -> Silhouettes:
+    """Segmentation masks of every observed, uncontacted person-frame (see the module docs):
+    from ``masks`` (the detection runs' pool) when given, else by re-running the crops."""
     config = config or SilhouetteConfig()
     detection = detection or DetectionConfig()
     frames = as_frames(frames)
@@ -61,30 +82,32 @@ def person_silhouettes(frames, tracks: PersonTracks, detection: DetectionConfig 
     if not config.enabled or P == 0:
         return out
     boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
-    with _landmarker(detection.model_copy(update=_MASK_CONFIDENCE), video_mode=False, num_poses=1, masks=True) as landmarker:
-        for t in range(T):
-            people = np.flatnonzero(tracks.observed[:, t] & np.isfinite(boxes[:, t]).all(-1))
-            if not len(people):
-                continue
-            frame = None
-            for p in people:
-                others = [q for q in people if q != p]
-                if others and (box_iou(boxes[others, t], boxes[p, t][None]) > config.max_contact_iou).any():
-                    continue
-                if frame is None:  # read once, only if someone in it needs a mask
-                    frame = np.asarray(frames[t])
-                square = square_crop(frame, boxes[p, t], config.crop_scale, detection.crop_side)
-                if square is None:
-                    continue
-                crop, left, top, size = square
-                result = landmarker.detect(_mp_image(crop))
-                found = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
-                if not found or not result.segmentation_masks:
-                    continue
-                if box_iou(keypoint_boxes(found[0][0], found[0][1]), boxes[p, t]) < config.min_iou:
-                    continue
-                mask = result.segmentation_masks[0].numpy_view()
-                out.mask[p, t] = cv2.resize(np.asarray(mask, np.float32), (S, S), interpolation=cv2.INTER_AREA)
-                out.box[p, t] = (left, top, left + size, top + size)
+    if masks is not None:
+        if masks.side != S:
+            raise ValueError(f"mask pool of side {masks.side}, silhouettes of side {S}")
+        for p, t in _uncontacted(tracks, boxes, config.max_contact_iou):
+            found = masks.best(t, boxes[p, t], config.min_iou)
+            if found is not None:
+                out.box[p, t], out.mask[p, t] = found
                 out.ok[p, t] = True
+        return out
+    with _landmarker(detection.model_copy(update=_MASK_CONFIDENCE), video_mode=False, num_poses=1, masks=True) as landmarker:
+        frame, frame_t = None, -1
+        for p, t in _uncontacted(tracks, boxes, config.max_contact_iou):
+            if frame_t != t:  # read once, only if someone in it needs a mask
+                frame, frame_t = np.asarray(frames[t]), t
+            square = square_crop(frame, boxes[p, t], config.crop_scale, detection.crop_side)
+            if square is None:
+                continue
+            crop, left, top, size = square
+            result = landmarker.detect(_mp_image(crop))
+            found = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
+            if not found or not result.segmentation_masks:
+                continue
+            if box_iou(keypoint_boxes(found[0][0], found[0][1]), boxes[p, t]) < config.min_iou:
+                continue
+            mask = result.segmentation_masks[0].numpy_view()
+            out.mask[p, t] = cv2.resize(np.asarray(mask, np.float32), (S, S), interpolation=cv2.INTER_AREA)
+            out.box[p, t] = (left, top, left + size, top + size)
+            out.ok[p, t] = True
     return out
