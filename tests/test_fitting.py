@@ -184,3 +184,47 @@ def test_empty_or_broken_silhouettes_do_not_break_the_fit(body, keypoint_model):
     fit = fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body, FitConfig(),
                      sil, SilhouetteConfig())
     assert np.isfinite(fit.body_pose).all() and np.isfinite(fit.transl).all() and fit.fitted.all()
+
+
+def test_detection_masks_lie_on_the_rendered_body(body):
+    """The masks the detection runs keep (full frame, tiles, crop re-runs; each maps its model
+    input back to the frame its own way) cover the person's silhouette drawn from the scene's
+    triangles, once mapped to frame pixels."""
+    import cv2
+
+    from anthrotap.mesh.detect import CropDetector, DetectionConfig, _tile_candidates, _tile_windows, detect_people
+    from anthrotap.mesh.silhouette import mask_pool
+    from anthrotap.synth import render_scene
+
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=6, seed=2), body)
+    video = render_scene(scene, body.rest_vertices, style="person")
+    truth = _rendered_silhouettes(scene)
+    H, W = video.shape[1:3]
+
+    def in_frame(square, mask):
+        x0, y0, x1, _ = (float(v) for v in square)
+        a = mask.shape[0] / (x1 - x0)  # frame px -> mask px
+        M = np.array([[a, 0, (0.5 - x0) * a - 0.5], [0, a, (0.5 - y0) * a - 0.5]])
+        return cv2.warpAffine(np.asarray(mask, np.float32), M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP) > 0.5
+
+    def iou_with_truth(pool, t):
+        found = pool.best(t, truth.box[0, t] * 1.0, 0.0)
+        assert found is not None, t
+        got, want = in_frame(*found), in_frame(truth.box[0, t], truth.mask[0, t])
+        return (got & want).sum() / (got | want).sum()
+
+    full = mask_pool()
+    detect_people(video, scene.config.fps, DetectionConfig(tile_every=0), masks=full)
+    crops = mask_pool()
+    with CropDetector(video, DetectionConfig(), crops) as detector:
+        for t in range(6):
+            xy, _ = project(scene.vertices[0, t], scene.intrinsics)
+            detector.detect(t, np.r_[xy.min(0), xy.max(0)])
+    tiles = mask_pool()
+    windows = [w for w in _tile_windows(H, W, 1)]
+    found, sources = _tile_candidates(video, [0], windows, DetectionConfig(), masks=True)[0]
+    for person, source in zip(found, sources):
+        tiles.add(0, person, *source)
+    scores = [iou_with_truth(full, t) for t in range(6)] + [iou_with_truth(crops, t) for t in range(6)] + \
+        [iou_with_truth(tiles, 0)]
+    assert min(scores) > 0.8, np.round(scores, 3)  # measured 0.92-0.95; a 10% scale error gives 0.14-0.18
