@@ -153,14 +153,18 @@ def speed(body, repeats: int):
 
     person_frames = []
     for _ in range(repeats):
+        from anthrotap.mesh.silhouette import mask_pool
+
         timed("detection, 1 tile level", detect_people, frames, fps, DetectionConfig(tile_levels=1))
-        det = timed("detection, 2 tile levels (default)", detect_people, frames, fps, DetectionConfig())
+        pool = mask_pool()
+        det = timed("detection, 2 tile levels, masks (default)", detect_people, frames, fps, DetectionConfig(), pool)
         tracks = timed("tracking", track_people, det, TrackingConfig(min_track_frames=2))
-        tracks, _ = timed("crop re-runs", recover_missed, frames, tracks)
+        tracks, _ = timed("crop re-runs", recover_missed, frames, tracks, None, None, pool)
         tracks, _ = timed("re-linking", relink_tracks, frames, tracks)
         tracks = drop_short_tracks(tracks, 10)
         tracks, _ = timed("left/right repair", repair_left_right, tracks)
-        sil = timed("silhouette masks", person_silhouettes, frames, tracks)
+        timed("silhouette masks re-run (before)", person_silhouettes, frames, tracks)
+        sil = timed("silhouette masks from the detection runs (default)", person_silhouettes, frames, tracks, None, None, pool)
         sel = BLAZEPOSE_TO_FIT
         timed("fitting (with silhouettes)", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel],
               tracks.world[:, :, sel], tracks.observed, tracks.span, K, body, None, sil)
@@ -170,7 +174,8 @@ def speed(body, repeats: int):
     out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames),
            "person_frames": int(np.median(person_frames))}
     total = sum(v for k, v in out["seconds"].items() if k not in ("detection, 1 tile level",
-                                                                  "fitting without silhouettes"))
+                                                                  "fitting without silhouettes",
+                                                                  "silhouette masks re-run (before)"))
     out["seconds_total_default"] = total
     out["person_frames_per_s_end_to_end"] = out["person_frames"] / total
     scene = generate_scene(SceneConfig(n_people=2, n_frames=120, seed=2), body)

@@ -224,12 +224,18 @@ def _silhouette_terms(sil, rp, rt, height) -> "_SilhouetteTerms | None":
                             torch.as_tensor(rows), t(height[rows]), vmodel, cfg)
 
 
-def _silhouette_loss(terms, pose, coeffs_v, rbp, transl, R, Kt, huber: float) -> torch.Tensor:
+def _silhouette_loss(terms, bones_posed, coeffs_v, transl, R, Kt, huber: float, cache: dict) -> torch.Tensor:
     """Silhouette loss summed over the rows with masks (per cent of the box height, Huber): projected
     vertices outside the mask (distance to it) + mask outline points farther from the nearest
-    projected vertex than the vertices' own spacing."""
+    projected vertex than the vertices' own spacing.
+
+    bones_posed : the batch's :meth:`KeypointModel.bone_transforms` (shared with the keypoints)
+    cache : a dict kept across the steps of one fit: the vertices' spacing is measured on the
+        first call and every 10th after it (it follows the body's image size, which barely moves
+        between steps)
+    """
     dt, squares, pts, valid, rows, h, vmodel, cfg = terms  # a _SilhouetteTerms
-    verts = vmodel.keypoints(pose[rows], coeffs_v, rbp, transl=transl[rows], global_rotation=R[rows])
+    verts = vmodel.points(bones_posed[rows], coeffs_v, transl=transl[rows], global_rotation=R[rows])
     z = verts[..., 2].clamp(min=1e-3)
     xy = torch.stack([Kt[0] * verts[..., 0] / z + Kt[2], Kt[1] * verts[..., 1] / z + Kt[3]], -1)  # (n, Vs, 2)
     # grid_sample's CPU backward writes out of bounds for NaN coordinates (a segfault): keep the
@@ -238,12 +244,19 @@ def _silhouette_loss(terms, pose, coeffs_v, rbp, transl, R, Kt, huber: float) ->
     grid = torch.nan_to_num(grid, nan=0.0, posinf=1.5, neginf=-1.5).clamp(-1.5, 1.5)
     outside = F.grid_sample(dt, grid[:, None], mode="bilinear", padding_mode="border", align_corners=False)[:, 0, 0]
     out_term = _huber(outside / h[:, None] * 100, huber).mean(-1)
-    diff = pts[:, :, None] - xy[:, None]  # (n, M, Vs, 2); smooth at 0 (cdist's gradient is NaN there)
-    d = (diff ** 2).sum(-1).add(1e-6).sqrt()
-    with torch.no_grad():  # no penalty within the vertices' own spacing (they are a sparse sample)
-        pair = ((xy[:, :, None] - xy[:, None]) ** 2).sum(-1).sqrt() + torch.eye(xy.shape[1]) * 1e9
-        spacing = torch.nan_to_num(pair.min(-1).values.median(-1).values, nan=0.0)
-    gap = (d.min(-1).values - spacing[:, None]).clamp(min=0)
+    with torch.no_grad():
+        # the nearest projected vertex of each outline point: min's gradient flows to it alone, so
+        # only those distances are differentiated
+        nearest = torch.cdist(pts, torch.nan_to_num(xy)).argmin(-1)  # (n, M)
+        calls = cache.get("calls", 0)
+        if calls % 10 == 0:  # no penalty within the vertices' own spacing (they are a sparse sample)
+            pair = ((xy[:, :, None] - xy[:, None]) ** 2).sum(-1).sqrt() + torch.eye(xy.shape[1]) * 1e9
+            cache["spacing"] = torch.nan_to_num(pair.min(-1).values.median(-1).values, nan=0.0)
+        cache["calls"] = calls + 1
+        spacing = cache["spacing"]
+    closest = torch.gather(xy, 1, nearest[..., None].expand(-1, -1, 2))  # (n, M, 2)
+    d = ((pts - closest) ** 2).sum(-1).add(1e-6).sqrt()  # smooth at 0 (the norm's gradient is NaN there)
+    gap = (d - spacing[:, None]).clamp(min=0)
     cover = _huber(gap / h[:, None] * 100, huber)
     cover_term = (cover * valid).sum(-1) / valid.sum(-1).clamp(min=1)
     return 10.0 * cfg.weight * (out_term + cover_term).sum()
@@ -341,6 +354,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     triples = _consecutive_triples(rp, rt)
     track_t = torch.as_tensor(track)
     sil_terms = _silhouette_terms(sil, rp, rt, height) if sil is not None else None
+    sil_cache: dict = {}
     coeffs_v = rbp_v = None
     all_rows = np.arange(B)
     for it in range(config.iterations):
@@ -356,12 +370,12 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
                 coeffs_v = coeffs_v.detach() if coeffs_v is not None else None
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
-        kp3 = model.keypoints(pose, coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R)
+        bones_posed = model.bone_transforms(pose, rbp[track_t])
+        kp3 = model.points(bones_posed, coeffs[track_t], transl=transl, global_rotation=R)
         loss = data_loss(kp3, all_rows).sum()
         if sil_terms is not None and it >= sil_terms.config.start * config.iterations:
-            srows = sil_terms.rows
-            loss = loss + _silhouette_loss(sil_terms, pose, coeffs_v[track_t[srows]],
-                                           rbp[track_t[srows]], transl, R, Kt, config.huber_2d)
+            loss = loss + _silhouette_loss(sil_terms, bones_posed, coeffs_v[track_t[sil_terms.rows]], transl, R, Kt,
+                                           config.huber_2d, sil_cache)
         loss = loss + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum()
         loss = loss + config.weight_shape_prior * (((phen - 0.5) / 0.25) ** 2).sum()
         if len(triples):

@@ -163,13 +163,26 @@ class KeypointModel:
         -------
         keypoints : (B, K, 3) float32 camera frame (x right, y down, z forward)
         """
-        B, J, _ = body_pose.shape
+        transforms = self.bone_transforms(body_pose, rest_bone_poses)
+        return self.points(transforms, coeffs, global_orient, transl, global_rotation)
+
+    def bone_transforms(self, body_pose, rest_bone_poses) -> torch.Tensor:
+        """(B, J', 4, 4) what :meth:`points` combines: the skinning transforms of all bones, or with
+        ``active_bones`` the posed poses of the root and active bones. Models with the same
+        ``active_bones`` share them (keypoints and a vertex subset posed once)."""
+        B = body_pose.shape[0]
         if self.active_bones is not None:
-            transforms = self._pruned_poses(body_pose, rest_bone_poses.expand(B, -1, -1, -1))
-        else:
-            pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
-            pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
-            transforms, _ = self.body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
+            return self._pruned_poses(body_pose, rest_bone_poses.expand(B, -1, -1, -1))
+        J = body_pose.shape[1]
+        pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
+        pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
+        transforms, _ = self.body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
+        return transforms
+
+    def points(self, transforms, coeffs, global_orient=None, transl=None, global_rotation=None) -> torch.Tensor:
+        """(B, K, 3) camera-frame points from :meth:`bone_transforms` and this model's coefficients
+        (arguments as :meth:`keypoints`)."""
+        B = transforms.shape[0]
         kp = torch.einsum("bjrc,bkjc->bkr", transforms[:, :, :3, :], coeffs.expand(B, -1, -1, -1))
         kp = kp @ self._to_camera.T
         if global_orient is not None:
