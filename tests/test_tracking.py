@@ -119,3 +119,34 @@ def test_tile_levels_cover_the_frame_with_smaller_windows():
         covered[top:top + side, left:left + side] = True
     assert covered.all()
     assert _tile_windows(400, 400, 1) == []  # a square frame: the full-frame pass covers it
+
+
+def test_gap_walk_stops_where_the_person_is_hidden():
+    """Crops walk into a gap from both ends and give up on a side after ``misses`` crops in a
+    row found nobody: a person hidden in the middle of the gap costs 2 x misses crops there,
+    the frames near both ends are still recovered, and misses=0 tries every frame."""
+    from anthrotap.mesh.recall import _walk_gap
+
+    box = np.array([100, 100, 150, 250], np.float32)
+    xy = np.stack(np.meshgrid(np.linspace(100, 150, 11), np.linspace(100, 250, 3)), -1).reshape(-1, 2)[:33]
+    person = (xy.astype(np.float32), np.ones(33, np.float32), np.zeros((33, 3), np.float32))
+    visible = {10, 11, 12, 18, 19}  # hidden in frames 13-17
+
+    class Crops:  # what _walk_gap needs of a CropDetector: detect(t, box) -> person or None
+        def __init__(self):
+            self.asked = []
+
+        def detect(self, t, _box):
+            self.asked.append(t)
+            return person if t in visible else None
+
+    frames_in_gap = np.arange(10, 20)
+    boxes = np.tile(box, (30, 1))
+    for misses, crops_expected in ((2, 9), (0, 10)):
+        crops = Crops()
+        found = _walk_gap(crops, frames_in_gap, boxes, 0.3, misses)
+        assert sorted(found) == sorted(visible)
+        assert len(crops.asked) == crops_expected and len(set(crops.asked)) == len(crops.asked)
+    visible = set()
+    crops = Crops()
+    assert _walk_gap(crops, frames_in_gap, boxes, 0.3, 2) == {} and len(crops.asked) == 4
