@@ -2,8 +2,9 @@
 
 Input: a synthetic scene with 3 people rendered at 1280x720 (default) to an mp4, plus its true
 body parameters as a precomputed HMR file (``anthrotap-hmr-v1``, Anny), so mesh recovery is the
-precomputed backend and every other stage runs as in a dataset run. Made once per size under
-``.cache/bench/`` (rendering 1,000 frames takes ~2 min).
+precomputed backend and every other stage runs as in a dataset run. ``--mesh fit`` runs the
+default mesh recovery instead (BlazePose + fitting, on the scene rendered in the detector-friendly
+"person" style). Made once per size under ``.cache/bench/`` (rendering 1,000 frames takes ~2 min).
 
 For each length a fresh subprocess runs the eight stage tasks' functions (no Prefect server)
 against a fresh cache and reports seconds per stage, the process's peak resident memory after
@@ -12,7 +13,7 @@ path (:func:`anthrotap.annotate.annotate_video`, frames, flows and meshes held w
 lengths given by --baseline-lengths. The memory exponent is the log-log slope of peak memory
 with video length.
 
-    .venv/bin/python bench/memory.py [--lengths 100 300 1000] [--baseline-lengths 100 300]
+    .venv/bin/python bench/memory.py [--lengths 100 300 1000] [--baseline-lengths 100 300] [--mesh fit]
 """
 
 import argparse
@@ -31,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from stages import peak_rss_mb  # noqa: E402  (bench/stages.py, next to this script)
 
 
-def make_input(length: int, width: int, height: int) -> tuple[Path, Path]:
+def make_input(length: int, width: int, height: int, style: str = "texture") -> tuple[Path, Path]:
     """(video.mp4, meshes.npz) of a 3-person scene, rendered frame by frame to disk."""
     import cv2
 
@@ -40,14 +41,14 @@ def make_input(length: int, width: int, height: int) -> tuple[Path, Path]:
     from anthrotap.synth import SceneConfig, generate_scene
     from anthrotap.synth.render import SceneRenderer
 
-    folder = ROOT / ".cache" / "bench" / f"memory_{length}_{width}x{height}"
+    folder = ROOT / ".cache" / "bench" / (f"memory_{length}_{width}x{height}" + ("" if style == "texture" else f"_{style}"))
     video, meshes = folder / "video.mp4", folder / "meshes.npz"
     if video.is_file() and meshes.is_file():
         return video, meshes
     folder.mkdir(parents=True, exist_ok=True)
     body = load_body_model()
     scene = generate_scene(SceneConfig(n_people=3, n_frames=length, width=width, height=height, seed=41), body)
-    renderer = SceneRenderer(scene, body.rest_vertices, supersample=1)
+    renderer = SceneRenderer(scene, body.rest_vertices, supersample=1, style=style)
     part = folder / "video.part.mp4"
     writer = cv2.VideoWriter(str(part), cv2.VideoWriter_fourcc(*"mp4v"), scene.config.fps, (width, height))
     try:
@@ -67,21 +68,23 @@ def make_input(length: int, width: int, height: int) -> tuple[Path, Path]:
     return video, meshes
 
 
-def _config(meshes: Path):
+def _config(meshes: Path, mesh: str = "precomputed"):
     from anthrotap.annotate import AnnotateConfig
 
     # decode at the source size: max_side None (the default 640 would downscale 1280x720 to 640x360)
+    if mesh == "fit":
+        return AnnotateConfig(decode={"max_side": None})
     return AnnotateConfig(decode={"max_side": None},
                           mesh_recovery={"backend": "precomputed", "precomputed_path": str(meshes)})
 
 
-def run_stages(video: Path, meshes: Path) -> dict:
+def run_stages(video: Path, meshes: Path, mesh: str = "precomputed") -> dict:
     """The eight stage tasks in pipeline order, in this process, on a fresh cache."""
     from anthrotap.sources import VideoSource
     from storage import StageCache
     from tasks.stages import decode, export, filtering, mesh_recovery, metrics, optical_flow, projection, visibility
 
-    cfg = _config(meshes)
+    cfg = _config(meshes, mesh)
     root = tempfile.mkdtemp(prefix="bench-memory-")
     out_root = tempfile.mkdtemp(prefix="bench-memory-out-")
     source = VideoSource(name="memory/scene", path=str(video))
@@ -112,17 +115,17 @@ def run_stages(video: Path, meshes: Path) -> dict:
             "peak_rss_mb": round(peak_rss_mb()), "stages": stages}
 
 
-def run_in_memory(video: Path, meshes: Path) -> dict:
+def run_in_memory(video: Path, meshes: Path, mesh: str = "precomputed") -> dict:
     """Baseline: the library path that holds frames, flows and meshes whole."""
     from anthrotap.annotate import annotate_video
 
     start = time.perf_counter()
-    annotate_video(video, tempfile.mkdtemp(prefix="bench-memory-lib-"), _config(meshes))
+    annotate_video(video, tempfile.mkdtemp(prefix="bench-memory-lib-"), _config(meshes, mesh))
     return {"end_to_end_s": round(time.perf_counter() - start, 1), "peak_rss_mb": round(peak_rss_mb())}
 
 
-def _child(mode: str, length: int, width: int, height: int) -> dict:
-    cmd = [sys.executable, __file__, "--child", mode, str(length), str(width), str(height)]
+def _child(mode: str, length: int, width: int, height: int, mesh: str = "precomputed") -> dict:
+    cmd = [sys.executable, __file__, "--child", mode, str(length), str(width), str(height), mesh]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if not line:
@@ -143,28 +146,31 @@ def main():
     parser.add_argument("--baseline-lengths", type=int, nargs="*", default=[100, 300])
     parser.add_argument("--size", type=int, nargs=2, default=[1280, 720], metavar=("W", "H"))
     parser.add_argument("--json", type=Path)
-    parser.add_argument("--child", nargs=4, help=argparse.SUPPRESS)
+    parser.add_argument("--mesh", choices=["precomputed", "fit"], default="precomputed",
+                        help="mesh recovery: the scene's true meshes as precomputed results, or the default backend")
+    parser.add_argument("--child", nargs=5, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    style = lambda mesh: "person" if mesh == "fit" else "texture"
     if args.child:
-        mode, length, width, height = args.child[0], *(int(v) for v in args.child[1:])
-        video, meshes = make_input(length, width, height)
-        result = run_stages(video, meshes) if mode == "stages" else run_in_memory(video, meshes)
+        mode, (length, width, height), mesh = args.child[0], (int(v) for v in args.child[1:4]), args.child[4]
+        video, meshes = make_input(length, width, height, style(mesh))
+        result = run_stages(video, meshes, mesh) if mode == "stages" else run_in_memory(video, meshes, mesh)
         print("RESULT " + json.dumps(result))
         return
     W, H = args.size
     for length in sorted(set(args.lengths) | set(args.baseline_lengths)):
-        make_input(length, W, H)  # rendered once, outside the measured processes
+        make_input(length, W, H, style(args.mesh))  # rendered once, outside the measured processes
     streamed, baseline = [], []
     for length in sorted(args.lengths):
-        r = _child("stages", length, W, H)
+        r = _child("stages", length, W, H, args.mesh)
         streamed.append(r)
-        print(f"cached stages  T={length:5d} rendered {W}x{H}, decoded {r['decoded_size']}, 3 people: "
+        print(f"cached stages  T={length:5d} rendered {W}x{H}, decoded {r['decoded_size']}, 3 people, mesh {args.mesh}: "
               f"{r['end_to_end_s']:7.1f} s  peak RSS {r['peak_rss_mb']:6d} MB")
         for name, s in r["stages"].items():
             print(f"    {name:14s} {s['seconds']:8.2f} s  RSS after {s['peak_rss_mb']:6d} MB  "
                   f"cache {s['cache_bytes_per_frame']:9d} B/frame")
     for length in sorted(args.baseline_lengths):
-        r = {"frames": length, **_child("memory", length, W, H)}
+        r = {"frames": length, **_child("memory", length, W, H, args.mesh)}
         baseline.append(r)
         print(f"in-memory path T={length:5d}: {r['end_to_end_s']:7.1f} s  peak RSS {r['peak_rss_mb']:6d} MB")
     for s in streamed:

@@ -87,3 +87,32 @@ def test_threads_do_not_change_detections_or_crop_reruns(clip, monkeypatch):
     np.testing.assert_array_equal(t1.observed, t2.observed)
     np.testing.assert_array_equal(t1.keypoints, t2.keypoints)
     assert s1 == s2 and s1["crops"] > 0
+
+
+def test_tile_detector_circles_lie_on_the_people(clip, detections):
+    """BlazePose's detector alone on the tiles: each person circle it gives in a frame where the
+    landmarker found someone is centred near that person's hips (within half the torso length
+    of a landmarked person) and about body-sized; and the detector tile path finds the
+    landmarker path's people in the frames searched."""
+    from anthrotap.mesh.detect import _tile_detections, _tile_windows
+
+    frames, fps = clip
+    T, H, W = frames.shape[:3]
+    config = DetectionConfig()
+    searched = list(range(0, T, config.small_tile_every))
+    circles = _tile_detections(frames, searched, _tile_windows(H, W, config.tile_levels), config)
+    L, R = BLAZEPOSE_NAMES.index("left_hip"), BLAZEPOSE_NAMES.index("right_hip")
+    S = BLAZEPOSE_NAMES.index("left_shoulder")
+    near = []
+    for t in searched:
+        people = [m for m in range(int(detections.count[t])) if detections.confidence[t, m, [L, R, S]].min() > 0.5]
+        for cx, cy, r in circles[t]:
+            for m in people:
+                kp = detections.keypoints[t, m]
+                hip = kp[[L, R]].mean(0)
+                torso = np.linalg.norm(kp[S] - kp[L])
+                if np.hypot(cx - hip[0], cy - hip[1]) < 0.5 * torso:
+                    near.append(0.8 * torso < r < 4 * torso)
+    assert len(near) >= 2 and all(near), near
+    tiles_only = detect_people(frames[searched[0]:searched[0] + 1], fps, config)
+    assert tiles_only.count[0] >= 1

@@ -17,6 +17,7 @@ silhouettes of the fit then cost no extra model runs.
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -49,6 +50,10 @@ class DetectionConfig(BaseModel):
                              "(level k: side = short side / k, overlapping grid); small tiles find small people")
     small_tile_every: int = Field(8, ge=1, description="levels 2 and up are searched every n-th frame only; crop "
                                   "re-runs fill the frames between")
+    tile_search: Literal["detector", "landmarker"] = Field(
+        "detector", description="tiles through BlazePose's person detector alone, landmarks then from crops of the "
+        "people nobody found yet ('detector'), or through the whole landmarker ('landmarker': landmarks for "
+        "everyone in every tile, ~2x the cost)")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -158,6 +163,15 @@ def _landmarker(config: DetectionConfig, video_mode: bool, num_poses: int, masks
     return vision.PoseLandmarker.create_from_options(options)
 
 
+def _import_mediapipe() -> None:
+    """Import the mediapipe modules both detection threads use, in this thread."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        import mediapipe.python.solution_base  # noqa: F401
+        from mediapipe.framework import calculator_pb2  # noqa: F401
+        from mediapipe.tasks.python import vision  # noqa: F401
+
+
 def _mp_image(rgb: np.ndarray):
     import mediapipe as mp
 
@@ -202,7 +216,9 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
     # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
     pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
     try:
-        searched = pool.submit(_tile_candidates, frames, tile_frames, tiles, config, masks is not None) if pool else None
+        search = _tile_detections if config.tile_search == "detector" else _tile_candidates
+        _import_mediapipe()  # here, not in two threads at once (mediapipe's protobuf modules import in a cycle)
+        searched = pool.submit(search, frames, tile_frames, tiles, config, masks is not None) if pool else None
         per_frame = []
         with _landmarker(config, video_mode=True, num_poses=config.num_poses, masks=masks is not None) as landmarker:
             for t in range(T):
@@ -212,11 +228,12 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
                 result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
                 per_frame.append(_people(result, np.array([W, H], np.float64), np.zeros(2)))
                 _add_masks(masks, t, result, per_frame[-1], (size[0] / W, 0.0, 0.0))
-        candidates = searched.result() if searched else _tile_candidates(frames, tile_frames, tiles, config,
-                                                                          masks is not None)
+        candidates = searched.result() if searched else search(frames, tile_frames, tiles, config, masks is not None)
     finally:
         if pool:
             pool.shutdown()
+    if config.tile_search == "detector":  # landmarks of the people the tiles found and nobody else did
+        candidates = _landmarks_of_new(frames, candidates, per_frame, config, masks)
     for t, found in candidates.items():
         found, found_masks = found
         new = _new_people(per_frame[t], found)
@@ -277,6 +294,106 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
                     sources += [None] * len(people)
             out[t] = (found, sources)
     return out
+
+
+_DETECTOR_GRAPH = """
+input_stream: "image"
+output_stream: "detections"
+node { calculator: "PoseDetectionCpu" input_stream: "IMAGE:image" output_stream: "DETECTIONS:detections" }
+"""
+
+
+def _pose_detector():
+    """mediapipe's own BlazePose person detector alone (its ``PoseDetectionCpu`` graph through the
+    solution API; the model ships in the wheel, with its anchors, letterboxing and non-maximum
+    suppression; score threshold 0.5): person circles without landmarks, ~11 ms per tile here."""
+    from google.protobuf import text_format
+    from mediapipe.framework import calculator_pb2
+    from mediapipe.python.solution_base import SolutionBase
+
+    graph = text_format.Parse(_DETECTOR_GRAPH, calculator_pb2.CalculatorGraphConfig())
+    return SolutionBase(graph_config=graph, outputs=["detections"])
+
+
+def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False) -> dict:
+    """Frame index -> person circles (cx, cy, r) px found in its tiles by the detector alone, one per
+    person (circles of overlapping tiles whose centres lie within half a radius merged, highest score
+    kept). The BlazePose detector's first two keypoints: the hip centre and a point on the circle
+    around the whole body."""
+    out = {}
+    if not tile_frames:
+        return out
+    detector = _pose_detector()
+    try:
+        for t in tile_frames:
+            frame, found = frames[t], []
+            full = min(frame.shape[:2])
+            for left, top, side in tiles:
+                if side < full and t % config.small_tile_every:
+                    continue
+                if side == full and t % config.tile_every:
+                    continue
+                tile = np.ascontiguousarray(frame[top:top + side, left:left + side])
+                if side > config.max_side:
+                    tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
+                for d in detector.process(tile).detections or []:
+                    k = d.location_data.relative_keypoints
+                    cx, cy = left + k[0].x * side - 0.5, top + k[0].y * side - 0.5
+                    found.append((cx, cy, float(np.hypot(k[1].x - k[0].x, k[1].y - k[0].y) * side), float(d.score[0])))
+            kept = []
+            for c in sorted(found, key=lambda c: -c[3]):
+                if all(np.hypot(c[0] - k[0], c[1] - k[1]) > 0.5 * max(c[2], k[2]) for k in kept):
+                    kept.append(c)
+            out[t] = [c[:3] for c in kept]
+    finally:
+        detector.close()
+    return out
+
+
+def _landmarks_of_new(frames, circles: dict, per_frame: list, config: DetectionConfig, masks) -> dict:
+    """Tile circles -> what :func:`_tile_candidates` returns, for the circles whose centre lies in
+    no box of the people found in that frame (10% margin): their landmarks from a crop re-run of
+    the circle's square (the crops spread over threads, each independent)."""
+    requests = []
+    for t, found in circles.items():
+        boxes = [keypoint_boxes(xy, c) for xy, c, _ in per_frame[t]]
+        for cx, cy, r in found:
+            inside = False
+            for x0, y0, x1, y1 in boxes:
+                mx, my = 0.1 * (x1 - x0), 0.1 * (y1 - y0)
+                inside |= bool(x0 - mx <= cx <= x1 + mx and y0 - my <= cy <= y1 + my)
+            if not inside and r > 2:
+                requests.append((t, np.array([cx - r, cy - r, cx + r, cy + r])))
+    results = crop_landmarks(frames, config, requests, masks)
+    out = {t: ([], []) for t in circles}
+    for (t, _), person in zip(requests, results):
+        if person is not None:
+            out[t][0].append(person)
+            out[t][1].append(None)  # its mask, if any, went into the pool with the crop
+    return out
+
+
+def crop_landmarks(frames, config: DetectionConfig, requests: list, masks=None) -> list:
+    """:meth:`CropDetector.detect` for each (t, box), spread over threads (one model each;
+    mediapipe releases the GIL; each crop is independent, so results do not depend on the split)."""
+    if not requests:  # no model to load
+        return []
+    n = min(worker_threads(), max(1, len(requests) // 4))
+
+    def run(part):
+        with CropDetector(frames, config, masks) as crops:
+            return [crops.detect(t, box) for t, box in part]
+
+    parts = [requests[i::n] for i in range(n)]
+    if n == 1:
+        results = [run(parts[0])]
+    else:
+        with ThreadPoolExecutor(n) as pool:
+            results = list(pool.map(run, parts))
+    found = [None] * len(requests)
+    for i, part in enumerate(results):
+        found[i::n] = part
+    return found
 
 
 def _new_people(found, candidates) -> list[int]:
