@@ -31,6 +31,7 @@ from .pose_bundle import ensure_pose_bundle
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "MaskPool"]
 
 N_LANDMARKS = 33
+_HIPS = (23, 24)  # BlazePose left_hip, right_hip
 # mediapipe's result parsing calls a deprecated protobuf API on every frame
 warnings.filterwarnings("ignore", message="SymbolDatabase.GetPrototype", category=UserWarning)
 
@@ -51,9 +52,9 @@ class DetectionConfig(BaseModel):
     small_tile_every: int = Field(8, ge=1, description="levels 2 and up are searched every n-th frame only; crop "
                                   "re-runs fill the frames between")
     tile_search: Literal["detector", "landmarker"] = Field(
-        "detector", description="tiles through BlazePose's person detector alone, landmarks then from crops of the "
-        "people nobody found yet ('detector'), or through the whole landmarker ('landmarker': landmarks for "
-        "everyone in every tile, ~2x the cost)")
+        "detector", description="tiles searched by BlazePose's person detector alone, the whole landmarker then "
+        "run only on the tiles where it saw someone no other run found ('detector'); or the landmarker on every "
+        "tile ('landmarker', ~2x the cost)")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -168,6 +169,10 @@ def _import_mediapipe() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         import mediapipe.python.solution_base  # noqa: F401
+        from mediapipe.calculators.tensor import (image_to_tensor_calculator_pb2, inference_calculator_pb2,  # noqa: F401
+                                                  tensors_to_detections_calculator_pb2)
+        from mediapipe.calculators.tflite import ssd_anchors_calculator_pb2  # noqa: F401
+        from mediapipe.calculators.util import non_max_suppression_calculator_pb2  # noqa: F401
         from mediapipe.framework import calculator_pb2  # noqa: F401
         from mediapipe.tasks.python import vision  # noqa: F401
 
@@ -232,8 +237,9 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
     finally:
         if pool:
             pool.shutdown()
-    if config.tile_search == "detector":  # landmarks of the people the tiles found and nobody else did
-        candidates = _landmarks_of_new(frames, candidates, per_frame, config, masks)
+    if config.tile_search == "detector":  # the whole landmarker only on tiles where the detector saw someone new
+        candidates = _landmark_tiles(frames, tiles, config, masks is not None,
+                                     _tiles_with_new_people(candidates, per_frame))
     for t, found in candidates.items():
         found, found_masks = found
         new = _new_people(per_frame[t], found)
@@ -265,9 +271,16 @@ def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]
     return out
 
 
-def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False) -> dict:
+def _scheduled(t: int, side: int, full: int, config: DetectionConfig) -> bool:
+    """Whether a tile of this side is searched in frame t (small tiles every small_tile_every-th frame)."""
+    return not (t % config.small_tile_every if side < full else t % config.tile_every)
+
+
+def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False,
+                     only: dict | None = None) -> dict:
     """Frame index -> (people found in its tiles (tile order), in pixels of the frame; per person
-    (mask (h, w) float32, mask-to-frame map) or None without masks)."""
+    (mask (h, w) float32, mask-to-frame map) or None without masks). ``only``: frame -> the tile
+    indices to search there (default: every tile the schedule gives)."""
     out = {}
     if not tile_frames:  # no model to load
         return out
@@ -275,10 +288,8 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
         for t in tile_frames:
             frame, found, sources = frames[t], [], []
             full = min(frame.shape[:2])
-            for left, top, side in tiles:
-                if side < full and t % config.small_tile_every:  # small tiles: every small_tile_every-th frame
-                    continue
-                if side == full and t % config.tile_every:
+            for i, (left, top, side) in enumerate(tiles):
+                if not _scheduled(t, side, full, config) if only is None else i not in only.get(t, ()):
                     continue
                 tile = frame[top:top + side, left:left + side]
                 if side > config.max_side:
@@ -296,42 +307,90 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
     return out
 
 
+#: mediapipe's PoseDetectionCpu graph written out (the same calculators and settings, checked to give
+#: identical detections on 270 tiles of the real clip), with the score threshold as a setting
 _DETECTOR_GRAPH = """
 input_stream: "image"
 output_stream: "detections"
-node { calculator: "PoseDetectionCpu" input_stream: "IMAGE:image" output_stream: "DETECTIONS:detections" }
+node {
+  calculator: "ImageToTensorCalculator"
+  input_stream: "IMAGE:image"
+  output_stream: "TENSORS:input_tensors"
+  output_stream: "LETTERBOX_PADDING:letterbox_padding"
+  options: { [mediapipe.ImageToTensorCalculatorOptions.ext] {
+      output_tensor_width: 224 output_tensor_height: 224 keep_aspect_ratio: true
+      output_tensor_float_range { min: -1.0 max: 1.0 } border_mode: BORDER_ZERO } }
+}
+node {
+  calculator: "InferenceCalculator"
+  input_stream: "TENSORS:input_tensors"
+  output_stream: "TENSORS:detection_tensors"
+  options: { [mediapipe.InferenceCalculatorOptions.ext] {
+      model_path: "mediapipe/modules/pose_detection/pose_detection.tflite" delegate { xnnpack {} } } }
+}
+node {
+  calculator: "SsdAnchorsCalculator"
+  output_side_packet: "anchors"
+  options: { [mediapipe.SsdAnchorsCalculatorOptions.ext] {
+      num_layers: 5 min_scale: 0.1484375 max_scale: 0.75 input_size_height: 224 input_size_width: 224
+      anchor_offset_x: 0.5 anchor_offset_y: 0.5 strides: 8 strides: 16 strides: 32 strides: 32 strides: 32
+      aspect_ratios: 1.0 fixed_anchor_size: true } }
+}
+node {
+  calculator: "TensorsToDetectionsCalculator"
+  input_stream: "TENSORS:detection_tensors"
+  input_side_packet: "ANCHORS:anchors"
+  output_stream: "DETECTIONS:unfiltered_detections"
+  options: { [mediapipe.TensorsToDetectionsCalculatorOptions.ext] {
+      num_classes: 1 num_boxes: 2254 num_coords: 12 box_coord_offset: 0 keypoint_coord_offset: 4
+      num_keypoints: 4 num_values_per_keypoint: 2 sigmoid_score: true score_clipping_thresh: 100.0
+      reverse_output_order: true x_scale: 224.0 y_scale: 224.0 h_scale: 224.0 w_scale: 224.0
+      min_score_thresh: SCORE } }
+}
+node {
+  calculator: "NonMaxSuppressionCalculator"
+  input_stream: "unfiltered_detections"
+  output_stream: "filtered_detections"
+  options: { [mediapipe.NonMaxSuppressionCalculatorOptions.ext] {
+      min_suppression_threshold: 0.3 overlap_type: INTERSECTION_OVER_UNION algorithm: WEIGHTED } }
+}
+node {
+  calculator: "DetectionLetterboxRemovalCalculator"
+  input_stream: "DETECTIONS:filtered_detections"
+  input_stream: "LETTERBOX_PADDING:letterbox_padding"
+  output_stream: "DETECTIONS:detections"
+}
 """
 
 
-def _pose_detector():
-    """mediapipe's own BlazePose person detector alone (its ``PoseDetectionCpu`` graph through the
-    solution API; the model ships in the wheel, with its anchors, letterboxing and non-maximum
-    suppression; score threshold 0.5): person circles without landmarks, ~11 ms per tile here."""
+def _pose_detector(min_score: float):
+    """BlazePose's person detector alone (mediapipe's pose detection graph, run through its
+    solution API; the model ships in the wheel): person circles without landmarks, ~11 ms per
+    tile here. ``min_score``: the detection threshold (mediapipe's own graph has 0.5; the
+    landmarker's ``min_pose_detection_confidence`` is this project's 0.3)."""
     from google.protobuf import text_format
     from mediapipe.framework import calculator_pb2
     from mediapipe.python.solution_base import SolutionBase
 
-    graph = text_format.Parse(_DETECTOR_GRAPH, calculator_pb2.CalculatorGraphConfig())
+    _import_mediapipe()  # registers the calculators' option extensions the graph text names
+    graph = text_format.Parse(_DETECTOR_GRAPH.replace("SCORE", repr(float(min_score))), calculator_pb2.CalculatorGraphConfig())
     return SolutionBase(graph_config=graph, outputs=["detections"])
 
 
 def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False) -> dict:
-    """Frame index -> person circles (cx, cy, r) px found in its tiles by the detector alone, one per
-    person (circles of overlapping tiles whose centres lie within half a radius merged, highest score
-    kept). The BlazePose detector's first two keypoints: the hip centre and a point on the circle
-    around the whole body."""
+    """Frame index -> person circles (tile index, cx, cy, r) px found in its tiles by BlazePose's
+    detector alone: its first two keypoints, the hip centre and a point on the circle around the
+    whole body."""
     out = {}
     if not tile_frames:
         return out
-    detector = _pose_detector()
+    detector = _pose_detector(config.min_detection_confidence)
     try:
         for t in tile_frames:
             frame, found = frames[t], []
             full = min(frame.shape[:2])
-            for left, top, side in tiles:
-                if side < full and t % config.small_tile_every:
-                    continue
-                if side == full and t % config.tile_every:
+            for i, (left, top, side) in enumerate(tiles):
+                if not _scheduled(t, side, full, config):
                     continue
                 tile = np.ascontiguousarray(frame[top:top + side, left:left + side])
                 if side > config.max_side:
@@ -339,61 +398,48 @@ def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionCon
                 for d in detector.process(tile).detections or []:
                     k = d.location_data.relative_keypoints
                     cx, cy = left + k[0].x * side - 0.5, top + k[0].y * side - 0.5
-                    found.append((cx, cy, float(np.hypot(k[1].x - k[0].x, k[1].y - k[0].y) * side), float(d.score[0])))
-            kept = []
-            for c in sorted(found, key=lambda c: -c[3]):
-                if all(np.hypot(c[0] - k[0], c[1] - k[1]) > 0.5 * max(c[2], k[2]) for k in kept):
-                    kept.append(c)
-            out[t] = [c[:3] for c in kept]
+                    found.append((i, cx, cy, float(np.hypot(k[1].x - k[0].x, k[1].y - k[0].y) * side)))
+            out[t] = found
     finally:
         detector.close()
     return out
 
 
-def _landmarks_of_new(frames, circles: dict, per_frame: list, config: DetectionConfig, masks) -> dict:
-    """Tile circles -> what :func:`_tile_candidates` returns, for the circles whose centre lies in
-    no box of the people found in that frame (10% margin): their landmarks from a crop re-run of
-    the circle's square (the crops spread over threads, each independent)."""
-    requests = []
+def _tiles_with_new_people(circles: dict, per_frame: list) -> dict:
+    """Frame -> indices of the tiles whose detector found someone nobody else found: a found person
+    whose hip centre lies within a third of a circle's radius of its centre (the detector's circle
+    is centred on the hips) is the same person."""
+    L, R = _HIPS
+    out = {}
     for t, found in circles.items():
-        boxes = [keypoint_boxes(xy, c) for xy, c, _ in per_frame[t]]
-        for cx, cy, r in found:
-            inside = False
-            for x0, y0, x1, y1 in boxes:
-                mx, my = 0.1 * (x1 - x0), 0.1 * (y1 - y0)
-                inside |= bool(x0 - mx <= cx <= x1 + mx and y0 - my <= cy <= y1 + my)
-            if not inside and r > 2:
-                requests.append((t, np.array([cx - r, cy - r, cx + r, cy + r])))
-    results = crop_landmarks(frames, config, requests, masks)
-    out = {t: ([], []) for t in circles}
-    for (t, _), person in zip(requests, results):
-        if person is not None:
-            out[t][0].append(person)
-            out[t][1].append(None)  # its mask, if any, went into the pool with the crop
+        hips = []
+        for xy, c, _ in per_frame[t]:
+            if min(c[L], c[R]) >= 0.3:
+                hips.append((xy[L] + xy[R]) / 2)
+            else:  # hips unsure: the box centre
+                box = keypoint_boxes(xy, c)
+                if np.isfinite(box).all():
+                    hips.append(((box[0] + box[2]) / 2, (box[1] + box[3]) / 2))
+        new = {i for i, cx, cy, r in found if all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in hips)}
+        if new:
+            out[t] = new
     return out
 
 
-def crop_landmarks(frames, config: DetectionConfig, requests: list, masks=None) -> list:
-    """:meth:`CropDetector.detect` for each (t, box), spread over threads (one model each;
-    mediapipe releases the GIL; each crop is independent, so results do not depend on the split)."""
-    if not requests:  # no model to load
-        return []
-    n = min(worker_threads(), max(1, len(requests) // 4))
-
-    def run(part):
-        with CropDetector(frames, config, masks) as crops:
-            return [crops.detect(t, box) for t, box in part]
-
-    parts = [requests[i::n] for i in range(n)]
-    if n == 1:
-        results = [run(parts[0])]
-    else:
-        with ThreadPoolExecutor(n) as pool:
-            results = list(pool.map(run, parts))
-    found = [None] * len(requests)
-    for i, part in enumerate(results):
-        found[i::n] = part
-    return found
+def _landmark_tiles(frames, tiles, config: DetectionConfig, masks: bool, only: dict) -> dict:
+    """:func:`_tile_candidates` on the tiles ``only`` names, the frames spread over threads (each
+    tile run is independent, so results do not depend on the split)."""
+    frames_needed = sorted(only)
+    n = min(worker_threads(), max(1, len(frames_needed) // 2))
+    if n <= 1:
+        return _tile_candidates(frames, frames_needed, tiles, config, masks, only)
+    with ThreadPoolExecutor(n) as pool:
+        parts = pool.map(lambda part: _tile_candidates(frames, part, tiles, config, masks, only),
+                         [frames_needed[i::n] for i in range(n)])
+        out = {}
+        for part in parts:
+            out.update(part)
+    return out
 
 
 def _new_people(found, candidates) -> list[int]:
