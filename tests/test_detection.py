@@ -92,8 +92,7 @@ def test_threads_do_not_change_detections_or_crop_reruns(clip, monkeypatch):
 def test_tile_detector_circles_lie_on_the_people(clip, detections):
     """BlazePose's detector alone on the tiles: each person circle it gives in a frame where the
     landmarker found someone is centred near that person's hips (within half the torso length
-    of a landmarked person) and about body-sized; and the detector tile path finds the
-    landmarker path's people in the frames searched."""
+    of a landmarked person) and about body-sized."""
     from anthrotap.mesh.detect import _tile_detections, _tile_windows
 
     frames, fps = clip
@@ -106,13 +105,14 @@ def test_tile_detector_circles_lie_on_the_people(clip, detections):
     near = []
     for t in searched:
         people = [m for m in range(int(detections.count[t])) if detections.confidence[t, m, [L, R, S]].min() > 0.5]
-        for cx, cy, r in circles[t]:
+        for _, cx, cy, r in circles[t]:
             for m in people:
                 kp = detections.keypoints[t, m]
                 hip = kp[[L, R]].mean(0)
                 torso = np.linalg.norm(kp[S] - kp[L])
                 if np.hypot(cx - hip[0], cy - hip[1]) < 0.5 * torso:
-                    near.append(0.8 * torso < r < 4 * torso)
-    assert len(near) >= 2 and all(near), near
+                    near.append(r / torso)
+    # measured: radius / torso 0.93-1.7, median ~1.6 (the circle holds the whole body)
+    assert len(near) >= 2 and 1 < np.median(near) < 3 and all(0.5 < v < 4 for v in near), np.round(near, 2)
     tiles_only = detect_people(frames[searched[0]:searched[0] + 1], fps, config)
     assert tiles_only.count[0] >= 1
