@@ -3,7 +3,8 @@ annotate flow (real Prefect server, Zarr cache on disk), as ratios measured in o
 video frame per stage; and what storing flow quantised (float16, 1/64 px) changes in the
 filter's decisions.
 
-Target: the filter-only re-run costs under 5% of the cold run.
+Target: the filter-only re-run (a new filter setting, into the same output folder) costs at most
+3% of the cold run.
 
     .venv/bin/python bench/cache.py [--frames 90] [--repeats 3] [--json out.json]
 """
@@ -80,14 +81,15 @@ def main():
             cold = annotate(params)
             cold_s = time.perf_counter() - t0
             cached, filter_only = [], []
-            for i in range(args.repeats):
+            for i in range(args.repeats):  # fully cached runs first: a filter change rewrites the label files
                 t0 = time.perf_counter()
                 warm = annotate(params)
                 cached.append(time.perf_counter() - t0)
                 assert all(warm["videos"][0]["cache_hit"].values())
-                # into its own folder: re-running A into a folder that B wrote would (correctly) rewrite
-                # A's files on the next A run, and this measures a cached run, not that
-                retuned = params.model_copy(update={"output_root": str(work / f"out_b{i}"), "config": config.model_copy(
+            for i in range(args.repeats):
+                # a new filter setting, into the same output folder (a user tuning the filter): the
+                # source video copy and the mesh overlay do not depend on it and are kept
+                retuned = params.model_copy(update={"config": config.model_copy(
                     update={"filtering": FilterParams(tau_dist=1.5 + 0.25 * i)})})
                 t0 = time.perf_counter()
                 again = annotate(retuned)
@@ -112,8 +114,8 @@ def main():
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(figures, indent=1))
-    ok = figures["filter_only_over_cold"] < 0.05
-    print(f"filter-only re-run / cold = {figures['filter_only_over_cold']:.3f} (target < 0.05: {'met' if ok else 'NOT met'})")
+    ok = figures["filter_only_over_cold"] <= 0.03
+    print(f"filter-only re-run / cold = {figures['filter_only_over_cold']:.3f} (target <= 0.03: {'met' if ok else 'NOT met'})")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=1))
 

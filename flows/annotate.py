@@ -240,7 +240,9 @@ def summary_markdown(summary: dict, params: AnnotateParameters) -> str:
     for v in summary["not_trainable"]:
         lines.append(f"- **not trainable** `{v['name']}`: {v['reason']}")
     if summary["videos"]:
-        png = base64.b64encode(summary_figure_png(summary)).decode()
+        written = Path(summary["summary_file"]).with_suffix(".png") if summary.get("summary_file") else None
+        drawn = written.read_bytes() if written is not None and written.is_file() else summary_figure_png(summary)
+        png = base64.b64encode(drawn).decode()  # drawn once, by finish_run
         lines += ["", f"![dataset summary](data:image/png;base64,{png})"]
     return "\n".join(lines)
 

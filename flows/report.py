@@ -145,8 +145,9 @@ def summary_figure_png(summary: dict) -> bytes:
     if np.isfinite(summary["complexity"]) and np.isfinite(summary["diversity"]):
         sc.scatter(summary["complexity"], summary["diversity"], marker="*", s=200, color="#dd8452", label="this run")
     sc.set(title="trajectory complexity vs diversity", xlabel="complexity", ylabel="diversity")
-    sc.legend(fontsize=8, loc="best")
-    fig.tight_layout()
+    sc.legend(fontsize=8, loc="upper right")  # "best" searches the plot for a place: slow
+    # fixed margins (tight_layout measured every text: half the figure's cost)
+    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.13, top=0.95, wspace=0.38, hspace=0.42)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
