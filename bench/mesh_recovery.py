@@ -163,7 +163,7 @@ def speed(body, repeats: int):
         tracks = timed("tracking", track_people, det, TrackingConfig(min_track_frames=2))
         tracks, _ = timed("crop re-runs", recover_missed, frames, tracks, None, None, pool)
         tracks, _ = timed("re-linking", relink_tracks, frames, tracks)
-        tracks = drop_short_tracks(tracks, 10)
+        tracks = drop_short_tracks(tracks, 10, TrackingConfig().min_height_px)
         tracks, _ = timed("left/right repair", repair_left_right, tracks)
         timed("silhouette masks re-run (before)", person_silhouettes, frames, tracks)
         sil = timed("silhouette masks from the detection runs (default)", person_silhouettes, frames, tracks, None, None, pool)

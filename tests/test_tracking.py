@@ -150,3 +150,22 @@ def test_gap_walk_stops_where_the_person_is_hidden():
     visible = set()
     crops = Crops()
     assert _walk_gap(crops, frames_in_gap, boxes, 0.3, 2) == {} and len(crops.asked) == 4
+
+
+def test_tracks_too_small_to_be_people_are_dropped():
+    """A track whose keypoint box is a few pixels tall (a pose-like speck in foliage, as the
+    tile search finds on the real clip) is dropped with min_height_px; a person-sized one stays,
+    and so does the speck without the threshold."""
+    from anthrotap.mesh.track import PersonTracks, drop_short_tracks
+
+    T = 12
+    person = np.stack([_person((200, 200), height=150, seed=1)] * T)
+    speck = np.stack([_person((400, 100), height=6, seed=2)] * T)
+    kp = np.stack([person, speck]).astype(np.float32)
+    conf = np.ones(kp.shape[:3], np.float32)
+    world = np.zeros(kp.shape[:3] + (3,), np.float32)
+    observed = np.ones((2, T), bool)
+    tracks = PersonTracks(kp, conf, world, observed, np.zeros_like(observed))
+    kept = drop_short_tracks(tracks, 10, min_height_px=16)
+    assert kept.n_people == 1 and np.array_equal(kept.keypoints[0], person)
+    assert drop_short_tracks(tracks, 10).n_people == 2

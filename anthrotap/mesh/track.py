@@ -34,6 +34,8 @@ class TrackingConfig(BaseModel):
     max_gap: int = Field(15, ge=0, description="bridge gaps up to this many frames; longer ones end the track")
     min_track_frames: int = Field(10, ge=1, description="drop tracks observed in fewer frames (mesh recovery "
                                   "counts them after crop re-runs)")
+    min_height_px: float = Field(16.0, ge=0, description="drop tracks whose median keypoint box is less tall (px): "
+                                 "pose-like specks in foliage or texture, too small to label")
     min_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below this do not count for matching")
     duplicate_distance: float = Field(0.15, ge=0, description="merge detections closer than this (box diagonals)")
 
@@ -193,8 +195,15 @@ def predicted_boxes(tracks: PersonTracks, min_confidence: float = 0.3) -> np.nda
     return out
 
 
-def drop_short_tracks(tracks: PersonTracks, min_frames: int) -> PersonTracks:
-    """The tracks observed in at least ``min_frames`` frames (order kept)."""
+def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: float = 0.0) -> PersonTracks:
+    """The tracks observed in at least ``min_frames`` frames whose median keypoint-box height
+    (observed frames, keypoints of confidence >= 0.3) is at least ``min_height_px`` (order kept)."""
     keep = tracks.observed.sum(1) >= min_frames
+    if min_height_px > 0 and tracks.n_people:
+        boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
+        heights = np.where(tracks.observed, boxes[..., 3] - boxes[..., 1], np.nan)
+        with np.errstate(all="ignore"):
+            median = np.array([np.nanmedian(h) if np.isfinite(h).any() else 0.0 for h in heights])
+        keep &= median >= min_height_px
     return PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep], tracks.observed[keep],
                         tracks.bridged[keep])
