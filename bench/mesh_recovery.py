@@ -156,8 +156,9 @@ def speed(body, repeats: int):
         from anthrotap.mesh.silhouette import mask_pool
 
         timed("detection, 1 tile level", detect_people, frames, fps, DetectionConfig(tile_levels=1))
-        timed("detection, 2 tile levels, landmarker tiles (before)", detect_people, frames, fps,
-              DetectionConfig(tile_search="landmarker"))
+        timed("detection, 2 tile levels, no masks (before)", detect_people, frames, fps, DetectionConfig())
+        timed("detection, 2 tile levels, detector tiles (option)", detect_people, frames, fps,
+              DetectionConfig(tile_search="detector"), mask_pool())
         pool = mask_pool()
         det = timed("detection, 2 tile levels, masks (default)", detect_people, frames, fps, DetectionConfig(), pool)
         tracks = timed("tracking", track_people, det, TrackingConfig(min_track_frames=2))
@@ -176,7 +177,8 @@ def speed(body, repeats: int):
     out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames),
            "person_frames": int(np.median(person_frames))}
     total = sum(v for k, v in out["seconds"].items() if k not in ("detection, 1 tile level",
-                                                                  "detection, 2 tile levels, landmarker tiles (before)",
+                                                                  "detection, 2 tile levels, no masks (before)",
+                                                                  "detection, 2 tile levels, detector tiles (option)",
                                                                   "fitting without silhouettes",
                                                                   "silhouette masks re-run (before)"))
     out["seconds_total_default"] = total

@@ -51,10 +51,11 @@ class DetectionConfig(BaseModel):
                              "(level k: side = short side / k, overlapping grid); small tiles find small people")
     small_tile_every: int = Field(8, ge=1, description="levels 2 and up are searched every n-th frame only; crop "
                                   "re-runs fill the frames between")
-    tile_search: Literal["detector", "landmarker"] = Field(
-        "detector", description="tiles searched by BlazePose's person detector alone, the whole landmarker then "
-        "run only on the tiles where it saw someone no other run found ('detector'); or the landmarker on every "
-        "tile ('landmarker', ~2x the cost)")
+    tile_search: Literal["landmarker", "detector"] = Field(
+        "landmarker", description="tiles through the whole landmarker ('landmarker'); or first through BlazePose's "
+        "person detector alone, the landmarker then only on the tiles where it saw someone no other run found "
+        "('detector': 10-25% faster detection, but it found fewer people in the synthetic crowd, "
+        "docs/mesh_recovery.md)")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
