@@ -154,13 +154,39 @@ def summary_figure_png(summary: dict) -> bytes:
     return buf.getvalue()
 
 
+def _figure_inputs_digest(summary: dict) -> str:
+    """SHA-256 of what :func:`summary_figure_png` draws (not the run's seconds or cache hits)."""
+    import hashlib
+
+    rows = [{k: r.get(k) for k in ("name", "labelled_points", "tracks_kept", "tracks", "complexity", "diversity")}
+            for r in summary["videos"]]
+    drawn = {"rows": rows, "people": summary["people_per_frame_histogram"],
+             "lengths": summary["track_length_histogram"], "complexity": summary["complexity"],
+             "diversity": summary["diversity"], "paper": PAPER_DATASETS}
+    return hashlib.sha256(json.dumps(drawn, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def write_dataset_summary(output_root: Path, summary: dict) -> Path:
-    """``summary.json`` and ``summary.png`` (:func:`summary_figure_png`) in the output root."""
+    """``summary.json`` and ``summary.png`` (:func:`summary_figure_png`) in the output root.
+
+    The figure is drawn again only when what it shows changed: its sidecar ``summary.png.key``
+    holds the digest of the figure's inputs and the PNG's checksum (a cached re-run keeps it)."""
     from anthrotap.export import _staged
+    from storage.keys import file_digest
 
     path = Path(output_root) / "summary.json"
     with _staged(path) as tmp:
         tmp.write_text(json.dumps(summary, indent=1, default=str))
-    with _staged(path.with_suffix(".png")) as tmp:
-        tmp.write_bytes(summary_figure_png(summary))
+    png, side = path.with_suffix(".png"), path.with_suffix(".png.key")
+    digest = _figure_inputs_digest(summary)
+    try:
+        kept = json.loads(side.read_text())
+        fresh = png.is_file() and kept.get("from") == digest and kept.get("sha256") == file_digest(png)
+    except (OSError, ValueError, AttributeError):
+        fresh = False
+    if not fresh:
+        with _staged(png) as tmp:
+            tmp.write_bytes(summary_figure_png(summary))
+        with _staged(side) as tmp:
+            tmp.write_text(json.dumps({"from": digest, "sha256": file_digest(png)}))
     return path

@@ -21,14 +21,16 @@ def _logger():
 
 
 def _mark(stage: str, hit: bool) -> None:
-    """Rename the running task run to say hit or miss (visible in the UI's run graph and lists)."""
-    try:
-        from prefect.client.orchestration import get_client
-        from prefect.runtime import task_run
+    """Rename the running task run to say hit or miss (visible in the UI's run graph and lists).
 
-        if task_run.id and task_run.task_name == stage:  # not when stages run inline in one task
-            with get_client(sync_client=True) as client:
-                client.set_task_run_name(task_run.id, f"{stage} · {'cache hit' if hit else 'computed'}")
+    The name is set on the engine's own task-run record, which its next state change reports:
+    renaming it through the API (as before) was undone by that report, and cost a request."""
+    try:
+        from prefect.context import TaskRunContext
+
+        ctx = TaskRunContext.get()
+        if ctx is not None and ctx.task.name == stage:  # not when stages run inline in one task
+            ctx.task_run.name = f"{stage} · {'cache hit' if hit else 'computed'}"
     except Exception:  # the mark is a convenience; never fail a stage for it
         pass
 

@@ -49,13 +49,30 @@ def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
     from test_outputs import assert_labels_match_entries
 
     assert_labels_match_entries(cold["videos"][0], params.cache_root, params.config)
+    png = tmp_path / "out" / "summary.png"
+    drawn = png.stat().st_mtime_ns
     warm = annotate(params)
     assert all(_hits(warm).values())
     assert warm["videos"][0]["tracks_kept"] == cold["videos"][0]["tracks_kept"]
+    # the UI marks every task run of the cached run as a hit (the server records task runs from
+    # the engine's events, so give it a moment)
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.sorting import TaskRunSort
+
+    for _ in range(40):
+        with get_client(sync_client=True) as client:
+            names = [r.name for r in client.read_task_runs(sort=TaskRunSort.EXPECTED_START_TIME_DESC, limit=8)]
+        if all(n.endswith("· cache hit") for n in names):
+            break
+        time.sleep(0.5)
+    assert sorted(n.split(" · ")[0] for n in names) == sorted(UPSTREAM + DOWNSTREAM), names
+    assert all(n.endswith("· cache hit") for n in names), names
+    assert png.stat().st_mtime_ns == drawn  # what the figure shows did not change: not drawn again
     retuned = annotate(params.model_copy(update={"config": params.config.model_copy(
         update={"filtering": FilterParams(tau_dist=2.5)})}))
     hits = _hits(retuned)
     assert all(hits[s] for s in UPSTREAM) and not any(hits[s] for s in DOWNSTREAM)
+    assert png.stat().st_mtime_ns != drawn  # other labels: the figure is drawn again
     cache = StageCache(params.cache_root)
     assert all(cache.verify(r["stage"], r["key"]) for r in cache.entries())
 
