@@ -67,7 +67,7 @@ def main():
                 runs.append((time.perf_counter() - start, summary["videos"][0]))
             wall, video = sorted(runs, key=lambda x: x[0])[len(runs) // 2]
             shares = {s: round(v / wall, 3) for s, v in video["seconds"].items()}
-            print(f"{label:28s} {args.frames} frames: fresh cache (warm process) {wall:6.1f} s (target <= 60)  tracks kept "
+            print(f"{label:28s} {args.frames} frames: fresh cache (warm process) {wall:6.1f} s (target <= 45)  tracks kept "
                   f"{video['tracks_kept']}  stage shares {shares}")
 
 

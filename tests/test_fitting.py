@@ -222,9 +222,10 @@ def test_detection_masks_lie_on_the_rendered_body(body):
             detector.detect(t, np.r_[xy.min(0), xy.max(0)])
     tiles = mask_pool()
     windows = [w for w in _tile_windows(H, W, 1)]
-    found, sources = _tile_candidates(video, [0], windows, DetectionConfig(), masks=True)[0]
-    for person, source in zip(found, sources):
-        tiles.add(0, person, *source)
+    found, entries = _tile_candidates(video, [0], windows, DetectionConfig(), masks=tiles)[0]
+    assert len(entries) == len(found) and all(e is not None for e in entries)
+    for entry in entries:
+        tiles.add_entry(0, entry)
     scores = [iou_with_truth(full, t) for t in range(6)] + [iou_with_truth(crops, t) for t in range(6)] + \
         [iou_with_truth(tiles, 0)]
     assert min(scores) > 0.8, np.round(scores, 3)  # measured 0.92-0.95; a 10% scale error gives 0.14-0.18

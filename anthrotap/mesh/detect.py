@@ -9,7 +9,7 @@ frame; ``count[t]`` says how many entries of frame t are real.
 Small people are often missed by the full-frame detector; :class:`CropDetector` re-runs the
 landmark model on given boxes (predicted from a person's track) at a larger scale.
 
-With ``masks=True`` every run (full frame, tiles, crops) also keeps BlazePose's segmentation
+Given a :class:`MaskPool` (``masks=``), every run (full frame, tiles, crops) also keeps BlazePose's segmentation
 mask of each person it finds, cropped to a square around the person (:class:`MaskPool`): the
 silhouettes of the fit then cost no extra model runs.
 """
@@ -68,7 +68,7 @@ class Detections:
     confidence: np.ndarray  #: (T, M, 33) float32 in [0, 1], 0 in padding
     world: np.ndarray  #: (T, M, 33, 3) float32 metres, hip-centred, NaN in padding
     count: np.ndarray  #: (T,) int64 people detected in frame t
-    masks: "MaskPool | None" = None  #: segmentation masks of the people found (``masks=True``)
+    masks: "MaskPool | None" = None  #: segmentation masks of the people found (when a pool was given)
 
     @property
     def n_frames(self) -> int:
@@ -107,9 +107,19 @@ class MaskPool:
         mask : (h, w) float in [0, 1], the model's mask over its input image
         mask_to_frame : (k, ox, oy): frame xy = (mask xy + 0.5) / k - 0.5 + (ox, oy)
         """
+        self.add_entry(t, self.entry(person, mask, mask_to_frame))
+
+    def add_entry(self, t: int, entry) -> None:
+        """Keep an entry made by :meth:`entry` (None: nothing to keep)."""
+        if entry is not None:
+            self.entries.setdefault(int(t), []).append(entry)
+
+    def entry(self, person, mask: np.ndarray, mask_to_frame: tuple[float, float, float]):
+        """The (box, square, mask) entry :meth:`add` keeps, without keeping it (a small copy: the
+        model's full-size mask can go); None when the person has no box."""
         box = keypoint_boxes(person[0], person[1])
         if not np.isfinite(box).all():
-            return
+            return None
         x0, y0, x1, y1 = (float(v) for v in box)
         size = max(x1 - x0, y1 - y0, 8.0) * self.scale
         left, top = (x0 + x1 - size) / 2, (y0 + y1 - size) / 2
@@ -123,8 +133,7 @@ class MaskPool:
         out = cv2.warpAffine(np.asarray(mask, np.float32), M, (S, S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         square = np.array([left, top, left + size, top + size], np.float32)
-        self.entries.setdefault(int(t), []).append((box.astype(np.float32), square,
-                                                    np.clip(out * 255 + 0.5, 0, 255).astype(np.uint8)))
+        return box.astype(np.float32), square, np.clip(out * 255 + 0.5, 0, 255).astype(np.uint8)
 
     def best(self, t: int, box, min_iou: float):
         """(square (4,), mask (S, S) float32 in [0, 1]) of the entry of frame t whose person box
@@ -224,7 +233,7 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
     try:
         search = _tile_detections if config.tile_search == "detector" else _tile_candidates
         _import_mediapipe()  # here, not in two threads at once (mediapipe's protobuf modules import in a cycle)
-        searched = pool.submit(search, frames, tile_frames, tiles, config, masks is not None) if pool else None
+        searched = pool.submit(search, frames, tile_frames, tiles, config, masks) if pool else None
         per_frame = []
         with _landmarker(config, video_mode=True, num_poses=config.num_poses, masks=masks is not None) as landmarker:
             for t in range(T):
@@ -234,21 +243,19 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
                 result = landmarker.detect_for_video(_mp_image(frame), int(round(t * 1000.0 / fps)))
                 per_frame.append(_people(result, np.array([W, H], np.float64), np.zeros(2)))
                 _add_masks(masks, t, result, per_frame[-1], (size[0] / W, 0.0, 0.0))
-        candidates = searched.result() if searched else search(frames, tile_frames, tiles, config, masks is not None)
+        candidates = searched.result() if searched else search(frames, tile_frames, tiles, config, masks)
     finally:
         if pool:
             pool.shutdown()
     if config.tile_search == "detector":  # the whole landmarker only on tiles where the detector saw someone new
-        candidates = _landmark_tiles(frames, tiles, config, masks is not None,
-                                     _tiles_with_new_people(candidates, per_frame))
+        candidates = _landmark_tiles(frames, tiles, config, masks, _tiles_with_new_people(candidates, per_frame))
     for t, found in candidates.items():
         found, found_masks = found
         new = _new_people(per_frame[t], found)
         per_frame[t] += [found[i] for i in new]
         if masks is not None:
             for i in new:
-                if found_masks[i] is not None:
-                    masks.add(t, found[i], *found_masks[i])
+                masks.add_entry(t, found_masks[i])
     detections = Detections.from_lists(per_frame)
     detections.masks = masks
     return detections
@@ -277,15 +284,17 @@ def _scheduled(t: int, side: int, full: int, config: DetectionConfig) -> bool:
     return not (t % config.small_tile_every if side < full else t % config.tile_every)
 
 
-def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False,
+def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: "MaskPool | None" = None,
                      only: dict | None = None) -> dict:
     """Frame index -> (people found in its tiles (tile order), in pixels of the frame; per person
-    (mask (h, w) float32, mask-to-frame map) or None without masks). ``only``: frame -> the tile
-    indices to search there (default: every tile the schedule gives)."""
+    its :meth:`MaskPool.entry` for ``masks``, or None). ``only``: frame -> the tile indices to
+    search there (default: every tile the schedule gives). Masks are cut to the pool's small
+    squares at once: the model's tile-sized masks of every candidate would add up to gigabytes
+    at 720p over 1,000 frames."""
     out = {}
     if not tile_frames:  # no model to load
         return out
-    with _landmarker(config, video_mode=False, num_poses=config.num_poses, masks=masks) as still:
+    with _landmarker(config, video_mode=False, num_poses=config.num_poses, masks=masks is not None) as still:
         for t in tile_frames:
             frame, found, sources = frames[t], [], []
             full = min(frame.shape[:2])
@@ -298,10 +307,10 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
                 result = still.detect(_mp_image(tile))
                 people = _people(result, np.array([side, side], np.float64), np.array([left, top], np.float64))
                 found += people
-                if masks and result.segmentation_masks:  # person i's mask is mask i (a copy: the result goes)
+                if masks is not None and result.segmentation_masks:  # person i's mask is mask i
                     k = tile.shape[1] / side
-                    sources += [(np.array(m.numpy_view(), np.float32), (k, float(left), float(top)))
-                                for m in result.segmentation_masks[:len(people)]]
+                    sources += [masks.entry(person, m.numpy_view(), (k, float(left), float(top)))
+                                for person, m in zip(people, result.segmentation_masks)]
                 else:
                     sources += [None] * len(people)
             out[t] = (found, sources)
@@ -378,7 +387,7 @@ def _pose_detector(min_score: float):
     return SolutionBase(graph_config=graph, outputs=["detections"])
 
 
-def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: bool = False) -> dict:
+def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks=None) -> dict:
     """Frame index -> person circles (tile index, cx, cy, r) px found in its tiles by BlazePose's
     detector alone: its first two keypoints, the hip centre and a point on the circle around the
     whole body."""
@@ -427,7 +436,7 @@ def _tiles_with_new_people(circles: dict, per_frame: list) -> dict:
     return out
 
 
-def _landmark_tiles(frames, tiles, config: DetectionConfig, masks: bool, only: dict) -> dict:
+def _landmark_tiles(frames, tiles, config: DetectionConfig, masks: "MaskPool | None", only: dict) -> dict:
     """:func:`_tile_candidates` on the tiles ``only`` names, the frames spread over threads (each
     tile run is independent, so results do not depend on the split)."""
     frames_needed = sorted(only)
