@@ -50,47 +50,51 @@ def union_boxes(tracks: np.ndarray, tracked: np.ndarray, size_hw, margin: float)
     return out
 
 
-def region_flows(frames: np.ndarray, boxes: list, preset: str = "medium"):
-    """DIS forward/backward on each pair's box only; zero elsewhere. Returns (fwd, bwd, seconds)."""
-    from anthrotap.flow import FlowConfig, _PRESETS, _gray
+def _dis(preset: str = "medium"):
+    from anthrotap.flow import _PRESETS
 
-    T, H, W = frames.shape[:3]
-    fwd = np.zeros((T - 1, H, W, 2), np.float32)
+    return cv2.DISOpticalFlow_create(_PRESETS[preset])
+
+
+def region_flows(gray: list, boxes: list, preset: str = "medium"):
+    """DIS forward/backward (:func:`anthrotap.flow.flow_pair`) on each pair's box only of the
+    (H, W) uint8 frames ``gray``; zero elsewhere. Returns (fwd, bwd, seconds)."""
+    from anthrotap.flow import flow_pair
+
+    H, W = gray[0].shape
+    fwd = np.zeros((len(gray) - 1, H, W, 2), np.float32)
     bwd = np.zeros_like(fwd)
-    dis = cv2.DISOpticalFlow_create(_PRESETS[FlowConfig(preset=preset).preset])
-    gray = [_gray(f) for f in frames]
+    dis = _dis(preset)
     t0 = time.perf_counter()
     for t, box in enumerate(boxes):
         if box is None:
             continue
         x0, y0, x1, y1 = box
         a, b = np.ascontiguousarray(gray[t][y0:y1, x0:x1]), np.ascontiguousarray(gray[t + 1][y0:y1, x0:x1])
-        fwd[t, y0:y1, x0:x1] = dis.calc(a, b, None)
-        bwd[t, y0:y1, x0:x1] = dis.calc(b, a, None)
+        fwd[t, y0:y1, x0:x1], bwd[t, y0:y1, x0:x1] = flow_pair(dis, a, b)
     return fwd, bwd, time.perf_counter() - t0
 
 
 def compare(name: str, frames, meshes, ids, margin: float) -> dict:
     from anthrotap.filtering import filter_tracks
-    from anthrotap.flow import _PRESETS, _gray, FlowConfig
+    from anthrotap.flow import _gray, flow_pair
     from anthrotap.pipeline import project_tracks, visibility_sequence
     from anthrotap.sampling import bilinear_sample
 
     T, H, W = frames.shape[:3]
     projected = project_tracks(meshes.vertices, meshes.tracked, ids, meshes.intrinsics)
     vis = visibility_sequence(meshes.vertices, meshes.tracked, meshes.faces, ids) & projected.in_view
-    # whole frame, timed the same way (one DIS object, both directions per pair)
-    dis = cv2.DISOpticalFlow_create(_PRESETS[FlowConfig().preset])
+    # whole frame, timed the same way (one DIS object, both directions per pair, as the stage)
+    dis = _dis()
     gray = [_gray(f) for f in frames]
     fwd = np.empty((T - 1, H, W, 2), np.float32)
     bwd = np.empty_like(fwd)
     t0 = time.perf_counter()
     for t in range(T - 1):
-        fwd[t] = dis.calc(gray[t], gray[t + 1], None)
-        bwd[t] = dis.calc(gray[t + 1], gray[t], None)
+        fwd[t], bwd[t] = flow_pair(dis, gray[t], gray[t + 1])
     whole_s = time.perf_counter() - t0
     boxes = union_boxes(projected.tracks, projected.tracked, (H, W), margin)
-    rf, rb, region_s = region_flows(frames, boxes)
+    rf, rb, region_s = region_flows(gray, boxes)
     area = np.mean([0.0 if b is None else (b[2] - b[0]) * (b[3] - b[1]) / (H * W) for b in boxes])
     # end-point difference at the points the filter reads (tracked points in frame t)
     diffs = []

@@ -26,12 +26,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from .._checks import as_frames
 from .._process import worker_threads
 from .boxes import box_iou, box_overlap, keypoint_boxes
+from .landmarks import BLAZEPOSE_NAMES
 from .pose_bundle import ensure_pose_bundle
 
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "MaskPool"]
 
 N_LANDMARKS = 33
-_HIPS = (23, 24)  # BlazePose left_hip, right_hip
+_HIPS = (BLAZEPOSE_NAMES.index("left_hip"), BLAZEPOSE_NAMES.index("right_hip"))
 # mediapipe's result parsing calls a deprecated protobuf API on every frame
 warnings.filterwarnings("ignore", message="SymbolDatabase.GetPrototype", category=UserWarning)
 
@@ -390,7 +391,8 @@ def _pose_detector(min_score: float):
 def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks=None) -> dict:
     """Frame index -> person circles (tile index, cx, cy, r) px found in its tiles by BlazePose's
     detector alone: its first two keypoints, the hip centre and a point on the circle around the
-    whole body."""
+    whole body. ``masks`` is not read (the signature is :func:`_tile_candidates`': the landmarker
+    pass on the chosen tiles keeps the masks)."""
     out = {}
     if not tile_frames:
         return out

@@ -266,7 +266,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
                sil=None):
     torch.manual_seed(0)
     J = body.n_bones
-    bones = [body.bone_index(b) for b in POSE_STD]
+    bones = list(model.active_bones)  # the pruned chain's bones, in POSE_STD order
     std = torch.tensor(list(POSE_STD.values()), dtype=torch.float32)
     rows = [(p, t) for p in people for t in np.flatnonzero(span[p])]
     B = len(rows)
@@ -355,7 +355,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     track_t = torch.as_tensor(track)
     sil_terms = _silhouette_terms(sil, rp, rt, height) if sil is not None else None
     sil_cache: dict = {}
-    coeffs_v = rbp_v = None
+    coeffs_v = None
     all_rows = np.arange(B)
     for it in range(config.iterations):
         opt.zero_grad()

@@ -13,8 +13,9 @@ T_j = W_a W0_a^-1 T0_j, so its coefficients fold into a's: c'_a = W0_a^-1 sum_j 
 bones j carried by a (a itself included), and k = sum_a W_a c'_a over posed bones only. The posed
 bones form a smaller chain, W_c = W_a E_c D'_c with the per-shape constant E_c = W0_a^-1 W0_c and
 D'_c = U_c^T D_c U_c (the delta rotation D_c in Anny's 'local-ref' axes, U_c the reference
-orientation). Exact (the same numbers up to float32 rounding) and ~3x cheaper per step than
-Anny's 104-bone chain.
+orientation). Exact (the same numbers up to float32 rounding) and several times cheaper per step
+than Anny's 104-bone chain (fitting on exact keypoints 28 -> 106 person-frames/s,
+``bench/mesh_recovery.py --part speed``).
 """
 
 import numpy as np

@@ -38,12 +38,9 @@ class RecallConfig(BaseModel):
 
 
 def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: float) -> bool:
-    if found is None:
+    if found is None or not _fits(found, expected_box, min_iou):
         return False
     xy, conf, world = found
-    box = keypoint_boxes(xy, conf)
-    if not np.isfinite(box).all() or box_iou(box, expected_box) < min_iou:
-        return False
     tracks.keypoints[p, t], tracks.confidence[p, t], tracks.world[p, t] = xy, conf, world
     tracks.observed[p, t] = True
     return True
