@@ -56,8 +56,8 @@ def annotate(
     paths: list[Path] = typer.Argument(None, help="video files or frame folders"),
     letsdance: Path = typer.Option(None, help="a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)"),
     letsdance_fps: float = typer.Option(10.0, help="frame rate of the Let's Dance frames (AnthroTAP reads them at 10)"),
-    out: Path = typer.Option(Path("outputs/annotate"), help="output root"),
-    cache: Path = typer.Option(Path(".cache/stages"), help="stage cache root (Zarr)"),
+    out: str = typer.Option("outputs/annotate", help="output root: a folder or an fsspec URL (s3://bucket/prefix)"),
+    cache: str = typer.Option(".cache/stages", help="stage cache root (Zarr): a folder or an fsspec URL"),
     config: Path = typer.Option(None, help="JSON file with AnnotateConfig fields (every stage's settings)"),
     backend: str = typer.Option(None, help="mesh recovery backend: fit | precomputed"),
     precomputed: Path = typer.Option(None, help="schema .npz of precomputed HMR results (one video)"),
@@ -151,26 +151,26 @@ def convert_hmr(
 
 cache_app = typer.Typer(help="The stage cache: ls | du | verify | gc.")
 app.add_typer(cache_app, name="cache")
-CACHE_OPT = typer.Option(Path(".cache/stages"), "--cache", help="stage cache root")
+CACHE_OPT = typer.Option(".cache/stages", "--cache", help="stage cache root: a folder or an fsspec URL (s3://bucket/prefix)")
 
 
 @cache_app.command("ls")
-def cache_ls(cache: Path = CACHE_OPT) -> None:
+def cache_ls(cache: str = CACHE_OPT) -> None:
     """List entries: stage, key, size, committed."""
-    from storage import StageCache
+    from storage import open_cache
 
-    for row in StageCache(cache).entries():
+    for row in open_cache(cache).entries():
         typer.echo(f"{row['stage']:14s} {row['key'][:16]}  {row['bytes'] / 1e6:9.2f} MB  "
                    f"{'complete' if row['complete'] else 'INCOMPLETE'}")
 
 
 @cache_app.command("du")
-def cache_du(cache: Path = CACHE_OPT) -> None:
+def cache_du(cache: str = CACHE_OPT) -> None:
     """Bytes per stage."""
-    from storage import StageCache
+    from storage import open_cache
 
     totals: dict = {}
-    for row in StageCache(cache).entries():
+    for row in open_cache(cache).entries():
         n, b = totals.get(row["stage"], (0, 0))
         totals[row["stage"]] = (n + 1, b + row["bytes"])
     for stage, (n, b) in sorted(totals.items()):
@@ -180,11 +180,11 @@ def cache_du(cache: Path = CACHE_OPT) -> None:
 
 
 @cache_app.command("verify")
-def cache_verify(cache: Path = CACHE_OPT, delete: bool = typer.Option(False, help="delete corrupt entries")) -> None:
+def cache_verify(cache: str = CACHE_OPT, delete: bool = typer.Option(False, help="delete corrupt entries")) -> None:
     """Check every entry's checksums; exit 1 if any is corrupt."""
-    from storage import StageCache
+    from storage import open_cache
 
-    store = StageCache(cache)
+    store = open_cache(cache)
     bad = [r for r in store.entries() if not store.verify(r["stage"], r["key"])]
     for r in bad:
         typer.echo(f"CORRUPT {r['stage']}/{r['key']}", err=True)
@@ -199,9 +199,9 @@ def cache_gc(
     paths: list[Path] = typer.Argument(None, help="the videos whose current entries to keep"),
     letsdance: Path = typer.Option(None, help="a Let's Dance root whose current entries to keep"),
     letsdance_fps: float = typer.Option(10.0, help="frame rate those runs gave the Let's Dance frames"),
-    out: Path = typer.Option(Path("outputs/annotate"), help="output root used by those runs"),
+    out: str = typer.Option("outputs/annotate", help="output root used by those runs"),
     config: Path = typer.Option(None, help="AnnotateConfig JSON of the runs to keep (default config if absent)"),
-    cache: Path = CACHE_OPT,
+    cache: str = CACHE_OPT,
     dry_run: bool = typer.Option(False, help="only list what would go"),
 ) -> None:
     """Delete every entry that the current config does not reference for these inputs."""
@@ -209,7 +209,7 @@ def cache_gc(
 
     from .annotate import AnnotateConfig
     from .sources import discover_inputs, discover_letsdance
-    from storage import StageCache
+    from storage import open_cache
     from tasks.plan import plan_keys
 
     cfg = AnnotateConfig(**(json.loads(config.read_text()) if config else {}))
@@ -217,7 +217,7 @@ def cache_gc(
     if letsdance:
         sources += discover_letsdance(letsdance, letsdance_fps)[0]
     keep = {(stage, key) for s in sources for stage, key in plan_keys(s, cfg, out).items()}
-    store = StageCache(cache)
+    store = open_cache(cache)
     doomed = [(r["stage"], r["key"]) for r in store.entries() if (r["stage"], r["key"]) not in keep]
     if not dry_run:
         store.gc(keep)

@@ -72,12 +72,13 @@ def discover_inputs(paths) -> list[VideoSource]:
     """Video files and frame folders given directly (names from their stems, made unique)."""
     sources, seen = [], set()
     for p in paths:
-        path = Path(p)
+        url = "://" in str(p)  # an object in a store (s3://bucket/clips/a.mp4): copied locally before decoding
+        path = Path(str(p).split("://", 1)[1]) if url else Path(p)
         name = path.stem if path.suffix.lower() in VIDEO_SUFFIXES else path.name
         base, i = name, 1
         while name in seen:
             i += 1
             name = f"{base}_{i}"
         seen.add(name)
-        sources.append(VideoSource(name=name, path=str(path)))
+        sources.append(VideoSource(name=name, path=str(p).rstrip("/") if url else str(path)))
     return sources

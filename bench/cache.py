@@ -63,7 +63,7 @@ def main():
     from anthrotap.filtering import FilterParams
     from anthrotap.video import DecodeConfig, read_frames
     from flows.annotate import AnnotateParameters, annotate
-    from storage import StageCache
+    from storage import open_cache
 
     work = Path(tempfile.mkdtemp(prefix="anthrotap-bench-cache-"))
     video = ROOT / "data" / "samples" / "sports2d_demo.mp4"
@@ -98,7 +98,7 @@ def main():
                 assert hits["mesh_recovery"] and hits["flow"] and not hits["filtering"]
         T = cold["videos"][0]["frames"]
         per_stage: dict = {}
-        for row in StageCache(params.cache_root).entries():
+        for row in open_cache(params.cache_root).entries():
             per_stage.setdefault(row["stage"], []).append(row["bytes"])
         figures = {
             "frames": T, "cold_s": round(cold_s, 2), "cached_s_median": round(float(np.median(cached)), 2),

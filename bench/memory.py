@@ -81,7 +81,7 @@ def _config(meshes: Path, mesh: str = "precomputed"):
 def run_stages(video: Path, meshes: Path, mesh: str = "precomputed") -> dict:
     """The eight stage tasks in pipeline order, in this process, on a fresh cache."""
     from anthrotap.sources import VideoSource
-    from storage import StageCache
+    from storage import open_cache
     from tasks.stages import decode, export, filtering, mesh_recovery, metrics, optical_flow, projection, visibility
 
     cfg = _config(meshes, mesh)
@@ -106,7 +106,7 @@ def run_stages(video: Path, meshes: Path, mesh: str = "precomputed") -> dict:
     f = stage("filtering", filtering, p, v, fl, cfg)
     mt = stage("metrics", metrics, d, m, p, f, cfg)
     stage("export", export, source, out_root, d, m, p, f, mt, cfg)
-    cache = StageCache(root)
+    cache = open_cache(root)
     T, Hd, Wd = (int(v) for v in cache.open("decode", d.key).group["frames"].shape[:3])
     for name, ref in refs.items():
         path = cache.path(name, ref.key)

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.sources import LETSDANCE_FPS, VideoSource, discover_inputs, discover_letsdance
-from storage import StageCache
+from storage import open_cache
 from tasks.stages import decode, export, filtering, mesh_recovery, metrics, optical_flow, projection, visibility
 
 from .report import dataset_summary, video_report, video_row, write_dataset_summary
@@ -89,8 +89,9 @@ def annotate_video_task(source: VideoSource, params: AnnotateParameters) -> dict
 
 def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> dict:
     """The stage graph of one video: as Prefect tasks (subflow) or their plain functions (inline)."""
-    from tasks.plan import downstream
+    from tasks.plan import downstream, localized
 
+    source = localized(source)  # a URL input is copied to this machine's scratch folder first
     root, cfg = params.cache_root, params.config
     force = set(params.force) | {d for s in params.force for d in downstream(s)}  # what follows a forced stage
     call = (lambda t: t.fn) if inline else (lambda t: t)
@@ -109,7 +110,7 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     mt = call(metrics)(root, d, m, p, f, cfg, "metrics" in force)
     e = call(export)(root, source, params.output_root, d, m, p, f, mt, cfg, "export" in force)
     refs = {r.stage: r for r in (d, m, p, v, fl, f, mt, e)}
-    cache = StageCache(root)
+    cache = open_cache(root)
     summary = {"name": source.name, **cache.open("metrics", mt.key).attrs,
                "outputs": cache.open("export", e.key).attrs["outputs"],
                "keys": {s: r.key for s, r in refs.items()},
@@ -145,20 +146,29 @@ def finish_run(rows: list[dict], failures: list[dict], skipped: list[str], secon
     """The dataset summary of finished videos, written to the output root (``summary.json``,
     ``summary.png``) with the dataset TAP-Vid pickle when asked; returns the summary."""
     params = effective(params)
+    from storage.outputs import is_url, join, local_copy, output_dir, publish
+
     summary = dataset_summary(rows, failures, skipped, seconds)
+    local, remote = output_dir(params.output_root), is_url(params.output_root)
+    written = []
     if params.config.export.tapvid_pickle and rows:
         from anthrotap.export import merge_tapvid_pickles
 
-        summary["tapvid_dataset"] = str(merge_tapvid_pickles(
-            Path(params.output_root) / "tapvid_dataset.pkl", [r["outputs"]["tapvid"] for r in rows]))
-    summary["summary_file"] = str(write_dataset_summary(Path(params.output_root), summary))
+        parts = [local_copy(r["outputs"]["tapvid"]) if remote else r["outputs"]["tapvid"] for r in rows]
+        written.append(merge_tapvid_pickles(local / "tapvid_dataset.pkl", parts))
+        summary["tapvid_dataset"] = join(params.output_root, "tapvid_dataset.pkl") if remote else str(written[-1])
+    path = write_dataset_summary(local, summary)
+    summary["summary_file"] = join(params.output_root, "summary.json") if remote else str(path)
+    if remote:  # summary.json is written again with the URLs it names, then everything is uploaded
+        path = write_dataset_summary(local, summary)
+        publish(params.output_root, local, written + [path, path.with_suffix(".png"), path.with_suffix(".png.key")])
     return summary
 
 
 def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParameters) -> dict:
     log = get_run_logger()
     params = effective(params)
-    StageCache(params.cache_root).clean_staging(older_than_s=6 * 3600)  # writers of a crashed run
+    open_cache(params.cache_root).clean_staging(older_than_s=6 * 3600)  # writers of a crashed run
     if skipped:
         log.warning("skipped %d files that are not Let's Dance frames, e.g. %s", len(skipped), skipped[:3])
     log.info("annotating %d videos", len(sources))
@@ -227,20 +237,22 @@ def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id:
 def summary_markdown(summary: dict, params: AnnotateParameters) -> str:
     import base64
 
+    from storage.outputs import display, output_dir
+
     from .report import summary_figure_png
 
     lines = [f"# AnthroTAP run: {summary['videos_done']} videos done, {len(summary['failed'])} failed",
              f"- complexity {summary['complexity']:.4f}, diversity {summary['diversity']:.4f}",
              f"- tracks kept {summary['tracks_kept']} of {summary['tracks']}; exported {summary['tracks_exported']} "
              f"with {summary['labelled_points']} labelled points",
-             f"- outputs: `{Path(params.output_root).resolve()}` (summary `{summary.get('summary_file', '')}`)",
-             f"- cache: `{Path(params.cache_root).resolve()}`, stage hits {summary['cache_hits']} of {summary['stage_runs']}"]
+             f"- outputs: `{display(params.output_root)}` (summary `{summary.get('summary_file', '')}`)",
+             f"- cache: `{display(params.cache_root)}`, stage hits {summary['cache_hits']} of {summary['stage_runs']}"]
     for f in summary["failed"]:
         lines.append(f"- **failed** `{f['name']}`: {f['error']}")
     for v in summary["not_trainable"]:
         lines.append(f"- **not trainable** `{v['name']}`: {v['reason']}")
     if summary["videos"]:
-        written = Path(summary["summary_file"]).with_suffix(".png") if summary.get("summary_file") else None
+        written = output_dir(params.output_root) / "summary.png" if summary.get("summary_file") else None
         drawn = written.read_bytes() if written is not None and written.is_file() else summary_figure_png(summary)
         png = base64.b64encode(drawn).decode()  # drawn once, by finish_run
         lines += ["", f"![dataset summary](data:image/png;base64,{png})"]

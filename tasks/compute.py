@@ -166,8 +166,10 @@ def _mark_written(path, key: str) -> None:
 
 
 def export(cache, refs, config, source, output_root):
+    from storage.outputs import is_url, output_dir, publish
+
     name = output_stem(source.name)
-    out = Path(output_root)
+    out = output_dir(output_root)  # the root, or for a URL this machine's mirror of it (published below)
     decoded, meshes = refs["decode"], refs["mesh_recovery"]
     video_rel = f"videos/{name}.mp4"
     mesh_video = out / "meshes" / f"{name}.mp4"
@@ -177,7 +179,7 @@ def export(cache, refs, config, source, output_root):
     # the video and the mesh overlay depend on decode / mesh recovery only: a filter-only
     # re-run keeps them when their sidecar says they came from the same entries (and match it)
     reuse_video = _written_from(out / video_rel, decoded.key)
-    outputs = export_video_labels(output_root, name, frames, fps, p.array("tracks"), f.array("label_visible"),
+    outputs = export_video_labels(out, name, frames, fps, p.array("tracks"), f.array("label_visible"),
                                   config.export, video_relpath=video_rel if reuse_video else None,
                                   person=p.array("person"), vertex=p.array("vertex"),
                                   body_model=measured["body_model"], labels=measured["trainable"])
@@ -189,4 +191,18 @@ def export(cache, refs, config, source, output_root):
             _mark_written(mesh_video, meshes.key + decoded.key)
         outputs["mesh_overlay"] = str(mesh_video)
     files = {k: file_digest(outputs[k]) for k in OUTPUT_FILE_KEYS if k in outputs}
-    return {}, {"outputs": outputs, "name": name, "files": files}
+    attrs = {"outputs": outputs, "name": name, "files": files}
+    if is_url(output_root):
+        stem = Path(video_rel).stem
+        written = [Path(outputs[k]) for k in OUTPUT_FILE_KEYS if k in outputs]
+        gone = [out / rel for rel in (f"labels/{stem}.npy", f"overlays/{stem}.mp4", f"tapvid/{stem}.pkl",
+                                      f"meshes/{stem}.mp4") if not (out / rel).exists()]
+        attrs["remote"] = publish(output_root, out, written, gone)
+        attrs["outputs"] = {k: (_to_url(output_root, out, v) if k in OUTPUT_FILE_KEYS else v) for k, v in outputs.items()}
+    return {}, attrs
+
+
+def _to_url(output_root, local_root: Path, path) -> str:
+    from storage.outputs import join
+
+    return join(output_root, Path(path).relative_to(local_root).as_posix())

@@ -156,7 +156,9 @@ def stage_config(stage: str, config: AnnotateConfig, source: VideoSource | None 
         out["source_fps"] = source.fps if source else None
     if stage == "export":
         out["output_name"] = output_stem(source.name)
-        out["output_root"] = str(Path(output_root).resolve())
+        from storage.outputs import display
+
+        out["output_root"] = display(output_root)  # a folder resolved, a URL as given (no credentials)
     return out
 
 
@@ -212,9 +214,19 @@ def stage_key_for(stage: str, config: AnnotateConfig, input_keys: dict[str, str]
     return stage_key(stage, stage_code(stage, config), stage_config(stage, config, source, output_root), inputs)
 
 
+def localized(source: VideoSource) -> VideoSource:
+    """The source with a URL input (``s3://...``) replaced by its local copy (same name)."""
+    if source.path and "://" in source.path and not source.frames:
+        from storage.outputs import local_copy
+
+        return VideoSource(name=source.name, path=str(local_copy(source.path)), fps=source.fps)
+    return source
+
+
 def plan_keys(source: VideoSource, config: AnnotateConfig, output_root) -> dict[str, str]:
     """Every stage's key for one source (nothing is computed or read but content hashes)."""
     keys: dict[str, str] = {}
+    source = localized(source)
     for stage in STAGE_INPUTS:
         keys[stage] = stage_key_for(stage, config, keys, source, output_root)
     return keys

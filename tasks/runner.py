@@ -4,7 +4,7 @@ import logging
 import time
 from typing import Callable
 
-from storage import StageCache
+from storage import open_cache
 
 from .refs import StageRef
 
@@ -48,7 +48,7 @@ def run_stage(cache_root: str, stage: str, key: str, compute: Callable, force: b
     instead (``out.append`` block by block, ``out.attrs``): frames and flows never sit whole in
     memory. Either way the entry is committed only when ``compute`` returns.
     """
-    cache = StageCache(cache_root)
+    cache = open_cache(cache_root)
     log = _logger()
     start = time.perf_counter()
     if not force and cache.get_valid(stage, key) is not None:
@@ -67,6 +67,6 @@ def run_stage(cache_root: str, stage: str, key: str, compute: Callable, force: b
     return StageRef(stage=stage, key=key, hit=False, seconds=seconds)
 
 
-def open_input(cache: StageCache, ref: StageRef):
+def open_input(cache, ref: StageRef):
     """The committed entry behind a reference (verified)."""
     return cache.open(ref.stage, ref.key, verify=True)

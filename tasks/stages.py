@@ -74,9 +74,13 @@ def metrics(cache_root: str, decoded: StageRef, meshes: StageRef, projected: Sta
 
 def stale_outputs(cache_root, ref: StageRef) -> list[str]:
     """Files an export entry reports that are missing or differ from the checksums it recorded."""
-    from storage import StageCache
+    from storage import open_cache
 
-    attrs = StageCache(cache_root).open("export", ref.key).attrs
+    attrs = open_cache(cache_root).open("export", ref.key).attrs
+    if "remote" in attrs:  # an object-store output root: size and ETag of each uploaded object
+        from storage.outputs import remote_stale
+
+        return remote_stale(attrs["remote"])
     bad = []
     for kind, digest in attrs.get("files", {}).items():
         path = Path(attrs["outputs"][kind])

@@ -68,3 +68,79 @@ def short_clip(sample_video, tmp_path_factory):
 
     frames, fps = read_frames(sample_video, DecodeConfig(max_frames=24, max_side=320))
     return write_video(tmp_path_factory.mktemp("short") / "short.mp4", frames, fps)
+
+
+def start_s3_server(port: int | None = None):
+    """moto's standalone S3-compatible server as its own process on 127.0.0.1; returns (proc, url).
+    Its state is in memory: a restarted server starts empty."""
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    if port is None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            urllib.request.urlopen(url + "/moto-api/", timeout=2)
+            return proc, url
+        except Exception:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise RuntimeError(f"moto server did not start on {url}")
+            time.sleep(0.2)
+
+
+def stop_process(proc) -> None:
+    """End a process this test started (by its handle: never anything else)."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except Exception:
+            proc.kill()
+            proc.wait(10)
+
+
+S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A real S3-compatible server (moto) on loopback for the object-store tests; yields its URL and
+    points this process's S3 clients (and the processes it starts) at it through the environment."""
+    import os
+
+    proc, url = start_s3_server()
+    saved = {k: os.environ.get(k) for k in (*S3_ENV, "AWS_ENDPOINT_URL")}
+    os.environ.update(S3_ENV, AWS_ENDPOINT_URL=url)
+    try:
+        yield url
+    finally:
+        stop_process(proc)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture
+def bucket(s3_server, tmp_path, monkeypatch):
+    """A fresh bucket on the loopback S3 server, as ``s3://<name>``; this test's own scratch folder."""
+    import uuid
+
+    import fsspec
+
+    name = f"t{uuid.uuid4().hex[:12]}"
+    fs, _ = fsspec.url_to_fs(f"s3://{name}")
+    fs.mkdir(name)
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "scratch"))
+    return f"s3://{name}"

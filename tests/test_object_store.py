@@ -1,0 +1,142 @@
+"""The stage cache on an object store, against a real S3-compatible server (moto's standalone
+server, its own process on 127.0.0.1): the commit protocol (data first, marker last), racing
+writers, tampering and vanished chunks, the cache commands on a store URL."""
+
+import json
+import subprocess
+import sys
+import threading
+
+import fsspec
+import numpy as np
+import pytest
+
+from storage import CorruptEntry, EntryVanished, ObjectStageCache, open_cache
+
+
+def _frames(seed=0, n=12):
+    return np.random.default_rng(seed).integers(0, 255, (n, 32, 48, 3), dtype=np.uint8)
+
+
+def test_round_trip_verify_and_listing(bucket):
+    cache = open_cache(f"{bucket}/cache")
+    assert isinstance(cache, ObjectStageCache)
+    frames, flow = _frames(), np.random.default_rng(1).normal(size=(11, 32, 48, 2)).astype(np.float16)
+    with cache.writing("decode", "k" * 64) as out:  # streamed, as decode and flow write
+        for t in range(0, 12, 5):
+            out.append("frames", frames[t:t + 5])
+        out.write("flow", flow)
+        out.attrs["fps"] = 30.0
+    entry = cache.open("decode", "k" * 64, verify=True)
+    np.testing.assert_array_equal(entry.array("frames"), frames)
+    np.testing.assert_array_equal(entry.lazy("frames")[7], frames[7])
+    np.testing.assert_array_equal(entry.array("flow"), flow)
+    assert entry.attrs == {"fps": 30.0} and str(entry.path).startswith(f"{bucket}/cache/entries/decode/")
+    assert cache.verify("decode", "k" * 64, full=True)
+    (row,) = cache.entries()
+    assert row["stage"] == "decode" and row["complete"] and row["bytes"] > 0
+    assert cache.get_valid("decode", "x" * 64) is None and not cache.exists("decode", "x" * 64)
+    fs, base = fsspec.url_to_fs(bucket)
+    marker = json.loads(fs.cat_file(f"{base}/cache/entries/decode/{'k' * 64}/marker.json"))
+    assert marker["writer"] in marker["data"] and set(marker["files"]) == set(marker["sizes"])
+    assert not fs.exists(f"{base}/cache/staging") or not fs.ls(f"{base}/cache/staging")  # intent removed
+
+
+def test_tampered_and_vanished_chunks_are_caught(bucket):
+    cache = open_cache(f"{bucket}/cache")
+    cache.put("decode", "a" * 64, {"frames": _frames()}, {"fps": 30.0})
+    fs, _ = fsspec.url_to_fs(bucket)
+    data = cache.open("decode", "a" * 64).path.split("://", 1)[1]
+    chunks = sorted(p for p in fs.find(data) if "/c/" in p)
+    # same size, other bytes: the listing check passes, the full check does not
+    blob = bytearray(fs.cat_file(chunks[0]))
+    blob[-1] ^= 0xFF
+    fs.pipe_file(chunks[0], bytes(blob))
+    assert cache.verify("decode", "a" * 64, full=False)
+    assert not cache.verify("decode", "a" * 64, full=True)
+    # a chunk removed after a reader opened the entry: reading it raises, it never reads as zeros
+    cache.put("decode", "b" * 64, {"frames": _frames(2)}, {"fps": 30.0}, chunks={"frames": (1, 32, 48, 3)})
+    entry = cache.open("decode", "b" * 64, verify=True)
+    data = entry.path.split("://", 1)[1]
+    fs.rm(f"{data}/frames/c/5/0/0/0")
+    with pytest.raises(EntryVanished):
+        entry.lazy("frames")[5]
+    np.testing.assert_array_equal(entry.lazy("frames")[4], _frames(2)[4])  # the rest still reads
+    assert not cache.verify("decode", "b" * 64, full=False)  # the listing no longer matches
+    assert cache.get_valid("decode", "b" * 64) is None and not cache.exists("decode", "b" * 64)  # deleted
+    # a marker that does not parse
+    fs.pipe_file(f"{cache.base}/entries/decode/{'c' * 64}/marker.json", b"{not json")
+    with pytest.raises(CorruptEntry):
+        cache.open("decode", "c" * 64)
+
+
+def test_two_writers_racing_on_one_key_leave_one_whole_entry(bucket):
+    """Both writers upload complete data; both reach the commit together (a barrier); exactly one
+    marker wins, the loser's data folder is removed, and the entry is entirely one writer's."""
+    cache = open_cache(f"{bucket}/cache")
+    barrier = threading.Barrier(2)
+    original = ObjectStageCache._commit
+
+    def commit_together(self, *args, **kwargs):
+        barrier.wait(timeout=30)
+        return original(self, *args, **kwargs)
+
+    ObjectStageCache._commit = commit_together
+    try:
+        threads = [threading.Thread(target=cache.put, args=("flow", "r" * 64, {"frames": _frames(seed)}, {"seed": seed}))
+                   for seed in (10, 20)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    finally:
+        ObjectStageCache._commit = original
+    entry = cache.open("flow", "r" * 64, verify=True)
+    seed = entry.attrs["seed"]
+    np.testing.assert_array_equal(entry.array("frames"), _frames(seed))  # never a mix of the two
+    fs, _ = fsspec.url_to_fs(bucket)
+    folders = [p for p in fs.ls(f"{cache.base}/entries/flow/{'r' * 64}") if p.endswith(".zarr")]
+    assert len(folders) == 1 and cache.verify("flow", "r" * 64, full=True)
+
+
+def test_forced_replacement_keeps_the_old_data_for_open_readers(bucket):
+    cache = open_cache(f"{bucket}/cache")
+    cache.put("filtering", "f" * 64, {"keep": np.arange(5)}, {"v": 1})
+    reader = cache.open("filtering", "f" * 64)
+    cache.put("filtering", "f" * 64, {"keep": np.arange(5) * 2}, {"v": 2}, replace=True)
+    np.testing.assert_array_equal(cache.open("filtering", "f" * 64).array("keep"), np.arange(5) * 2)
+    np.testing.assert_array_equal(reader.array("keep"), np.arange(5))  # still readable
+    assert cache.clean_staging(older_than_s=3600) == 0  # its replacer (this process) still runs
+    assert cache.clean_staging(older_than_s=0.0) == 1  # ... unless the retired entry is old enough
+    with pytest.raises(EntryVanished):
+        reader.group["keep"][...]
+
+
+def test_credentials_in_the_url_are_refused(bucket):
+    with pytest.raises(ValueError, match="credentials"):
+        open_cache("s3://AKIA:secret@bucket/cache")
+
+
+def test_cache_commands_on_a_store_url(bucket):
+    root = f"{bucket}/cache"
+    cache = open_cache(root)
+    cache.put("decode", "a" * 64, {"frames": _frames()}, {})
+    cache.put("mesh_recovery", "b" * 64, {"x": np.ones(4)}, {})
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "anthrotap.cli", "cache", *args, "--cache", root],
+                              capture_output=True, text=True, timeout=120)
+
+    ls = cli("ls")
+    assert ls.returncode == 0 and ls.stdout.count("complete") == 2, ls.stderr
+    du = cli("du")
+    assert "total" in du.stdout and "    2 entries" in du.stdout
+    assert cli("verify").returncode == 0
+    fs, _ = fsspec.url_to_fs(bucket)
+    chunk = next(p for p in fs.find(cache.open("decode", "a" * 64).path.split("://", 1)[1]) if "/c/" in p)
+    fs.pipe_file(chunk, b"junk")
+    bad = cli("verify", "--delete")
+    assert bad.returncode == 1 and "CORRUPT decode/" in bad.stderr
+    assert [r["stage"] for r in cache.entries()] == ["mesh_recovery"]
+    gc = cli("gc")  # no inputs given: nothing is referenced, everything goes
+    assert gc.returncode == 0 and cache.entries() == []
