@@ -343,6 +343,7 @@ class ObjectStageCache:
                         json.dumps({"stage": stage, "key": key, "data": data_name, "started": time.time()}).encode())
             uploaded = True
             self._upload(local, data, sorted(files), stage)
+            self._check_upload(data, sizes)  # a store that lost objects mid-upload (a restart) gets no marker
             _failpoint(stage, "uploaded")
             marker = {"stage": stage, "key": key, "writer": writer_id, "data": data_name, "files": files,
                       "sizes": sizes, "written": time.time(),
@@ -376,6 +377,16 @@ class ObjectStageCache:
                 batch, start = batch[half - start:], half
             if batch:
                 self._retry("uploading", self.fs.put, [str(local / r) for r in batch], [f"{data}/{r}" for r in batch])
+
+    def _check_upload(self, data: str, sizes: dict[str, int]) -> None:
+        """The store lists every uploaded file with its size (one LIST), else StoreUnavailable."""
+        self.fs.invalidate_cache(data)
+        listed = self._listing(data)
+        lost = sorted(rel for rel, size in sizes.items() if listed.get(rel) != size)
+        if lost:
+            raise StoreUnavailable(errno.EIO, f"object store {self.url} does not list {len(lost)} of the {len(sizes)} "
+                                              f"files just uploaded to {self._url(data)} (e.g. {lost[:2]}): it lost "
+                                              f"them; nothing of this entry was committed, re-run to resume")
 
     def _commit(self, stage: str, key: str, data: str, data_name: str, marker: bytes, replace: bool) -> None:
         path = f"{self._entry_dir(stage, key)}/{_MARKER}"

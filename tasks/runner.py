@@ -68,5 +68,12 @@ def run_stage(cache_root: str, stage: str, key: str, compute: Callable, force: b
 
 
 def open_input(cache, ref: StageRef):
-    """The committed entry behind a reference (verified)."""
-    return cache.open(ref.stage, ref.key, verify=True)
+    """The committed entry behind a reference (verified); one that has gone since it was committed
+    (deleted, or lost by the store) raises CorruptEntry naming the cache, not a bare KeyError."""
+    from storage import CorruptEntry
+
+    try:
+        return cache.open(ref.stage, ref.key, verify=True)
+    except KeyError:
+        raise CorruptEntry(f"{cache.root}: input entry {ref.stage}/{ref.key} is no longer in the cache (deleted, "
+                           f"or lost by the store); re-run to recompute it") from None
