@@ -12,7 +12,7 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from anthrotap.annotate import AnnotateConfig
 from anthrotap.sources import LETSDANCE_FPS, VideoSource, discover_inputs, discover_letsdance
@@ -46,6 +46,18 @@ class AnnotateParameters(BaseModel):
     max_videos: int | None = Field(None, ge=1, description="only the first videos (sorted by name)")
     workers: int = Field(0, ge=0, le=64, description="0: videos one after another (a subflow each); n: videos fanned "
                                                      "out over n Dask worker processes on this machine")
+    dask_address: str | None = Field(None, description="address of a running Dask scheduler (tcp://host:8786): videos "
+                                     "fan out to its workers instead (use an object-store cache_root/output_root "
+                                     "that every worker reaches, e.g. s3://bucket/prefix)")
+    shard: int = Field(0, ge=0, description="annotate only this shard of the inputs (0 .. num_shards-1)")
+    num_shards: int = Field(1, ge=1, le=100000, description="split the inputs into this many shards by a stable hash "
+                                                            "of each video's name (one flow run or machine per shard)")
+
+    @model_validator(mode="after")
+    def _shard_in_range(self):
+        if self.shard >= self.num_shards:
+            raise ValueError(f"shard {self.shard} is not below num_shards {self.num_shards}")
+        return self
 
     @field_validator("force")
     @classmethod
@@ -61,7 +73,17 @@ def _sources(params: AnnotateParameters) -> tuple[list[VideoSource], list[str]]:
     if params.letsdance_root:
         found, skipped = discover_letsdance(params.letsdance_root, params.letsdance_fps)
         sources += found
+    if params.num_shards > 1:
+        sources = [s for s in sources if shard_of(s.name, params.num_shards) == params.shard]
     return (sources[: params.max_videos] if params.max_videos else sources), skipped
+
+
+def shard_of(name: str, num_shards: int) -> int:
+    """The shard of a video: a stable hash of its name, so a video keeps its shard when the dataset
+    grows or is listed in another order."""
+    import hashlib
+
+    return int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big") % num_shards
 
 
 @flow(name="annotate-video", flow_run_name="{source.name}", task_runner=ThreadPoolTaskRunner(max_workers=2))
@@ -80,7 +102,10 @@ def annotate_video_task(source: VideoSource, params: AnnotateParameters) -> dict
 
     from anthrotap._process import THREADS_ENV
 
-    threads = max(1, (os.cpu_count() or 1) // max(params.workers, 1))
+    # a LocalCluster's n workers share this machine's cores; a remote worker uses ANTHROTAP_THREADS or all of its own
+    preset = os.environ.get(THREADS_ENV, "")
+    threads = int(preset) if params.dask_address and preset.isdigit() and int(preset) > 0 else \
+        max(1, (os.cpu_count() or 1) // max(params.workers, 1))
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
     os.environ[THREADS_ENV] = str(threads)  # detection, crop re-runs and ray casting
@@ -149,18 +174,19 @@ def finish_run(rows: list[dict], failures: list[dict], skipped: list[str], secon
     from storage.outputs import is_url, join, local_copy, output_dir, publish
 
     summary = dataset_summary(rows, failures, skipped, seconds)
+    shard = f".shard-{params.shard}-of-{params.num_shards}" if params.num_shards > 1 else ""  # shards never clash
     local, remote = output_dir(params.output_root), is_url(params.output_root)
     written = []
     if params.config.export.tapvid_pickle and rows:
         from anthrotap.export import merge_tapvid_pickles
 
         parts = [local_copy(r["outputs"]["tapvid"]) if remote else r["outputs"]["tapvid"] for r in rows]
-        written.append(merge_tapvid_pickles(local / "tapvid_dataset.pkl", parts))
-        summary["tapvid_dataset"] = join(params.output_root, "tapvid_dataset.pkl") if remote else str(written[-1])
-    path = write_dataset_summary(local, summary)
-    summary["summary_file"] = join(params.output_root, "summary.json") if remote else str(path)
-    if remote:  # summary.json is written again with the URLs it names, then everything is uploaded
-        path = write_dataset_summary(local, summary)
+        written.append(merge_tapvid_pickles(local / f"tapvid_dataset{shard}.pkl", parts))
+        summary["tapvid_dataset"] = join(params.output_root, written[-1].name) if remote else str(written[-1])
+    path = write_dataset_summary(local, summary, f"summary{shard}")
+    summary["summary_file"] = join(params.output_root, path.name) if remote else str(path)
+    if remote:  # the summary is written again with the URLs it names, then everything is uploaded
+        path = write_dataset_summary(local, summary, f"summary{shard}")
         publish(params.output_root, local, written + [path, path.with_suffix(".png"), path.with_suffix(".png.key")])
     return summary
 
@@ -183,8 +209,8 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
         else:
             rows.append(outcome["summary"])
 
-    if params.workers:
-        outcomes = fan_out.with_options(task_runner=_dask_runner(params.workers))(sources, params, str(progress))
+    if params.workers or params.dask_address:
+        outcomes = fan_out.with_options(task_runner=_dask_runner(params))(sources, params, str(progress))
         for source, outcome in zip(sources, outcomes):
             collect(source, outcome)
     else:
@@ -205,10 +231,12 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
     return summary
 
 
-def _dask_runner(workers: int):
+def _dask_runner(params: AnnotateParameters):
     from prefect_dask import DaskTaskRunner
 
-    return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
+    if params.dask_address:  # an existing cluster: its workers may be other machines
+        return DaskTaskRunner(address=params.dask_address)
+    return DaskTaskRunner(cluster_kwargs={"n_workers": params.workers, "threads_per_worker": 1, "processes": True,
                                           "dashboard_address": None, "host": "127.0.0.1"})
 
 
@@ -220,7 +248,7 @@ def _outcome(state) -> dict:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
-@flow(name="annotate-fan-out", flow_run_name="{params.workers} Dask workers")
+@flow(name="annotate-fan-out", flow_run_name="Dask workers")
 def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id: str) -> list[dict]:
     """Videos as tasks on Dask worker processes (LocalCluster); progress updated as they finish."""
     from uuid import UUID
@@ -252,7 +280,8 @@ def summary_markdown(summary: dict, params: AnnotateParameters) -> str:
     for v in summary["not_trainable"]:
         lines.append(f"- **not trainable** `{v['name']}`: {v['reason']}")
     if summary["videos"]:
-        written = output_dir(params.output_root) / "summary.png" if summary.get("summary_file") else None
+        written = output_dir(params.output_root) / Path(summary["summary_file"]).with_suffix(".png").name \
+            if summary.get("summary_file") else None
         drawn = written.read_bytes() if written is not None and written.is_file() else summary_figure_png(summary)
         png = base64.b64encode(drawn).decode()  # drawn once, by finish_run
         lines += ["", f"![dataset summary](data:image/png;base64,{png})"]

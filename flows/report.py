@@ -166,15 +166,16 @@ def _figure_inputs_digest(summary: dict) -> str:
     return hashlib.sha256(json.dumps(drawn, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def write_dataset_summary(output_root: Path, summary: dict) -> Path:
-    """``summary.json`` and ``summary.png`` (:func:`summary_figure_png`) in the output root.
+def write_dataset_summary(output_root: Path, summary: dict, stem: str = "summary") -> Path:
+    """``<stem>.json`` and ``<stem>.png`` (:func:`summary_figure_png`) in the output root
+    (``summary``, or ``summary.shard-<i>-of-<n>`` for a shard of a sharded run).
 
     The figure is drawn again only when what it shows changed: its sidecar ``summary.png.key``
     holds the digest of the figure's inputs and the PNG's checksum (a cached re-run keeps it)."""
     from anthrotap.export import _staged
     from storage.keys import file_digest
 
-    path = Path(output_root) / "summary.json"
+    path = Path(output_root) / f"{stem}.json"
     with _staged(path) as tmp:
         tmp.write_text(json.dumps(summary, indent=1, default=str))
     png, side = path.with_suffix(".png"), path.with_suffix(".png.key")
