@@ -70,46 +70,7 @@ def short_clip(sample_video, tmp_path_factory):
     return write_video(tmp_path_factory.mktemp("short") / "short.mp4", frames, fps)
 
 
-def start_s3_server(port: int | None = None):
-    """moto's standalone S3-compatible server as its own process on 127.0.0.1; returns (proc, url).
-    Its state is in memory: a restarted server starts empty."""
-    import socket
-    import subprocess
-    import sys
-    import time
-    import urllib.request
-
-    if port is None:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            urllib.request.urlopen(url + "/moto-api/", timeout=2)
-            return proc, url
-        except Exception:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                raise RuntimeError(f"moto server did not start on {url}")
-            time.sleep(0.2)
-
-
-def stop_process(proc) -> None:
-    """End a process this test started (by its handle: never anything else)."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except Exception:
-            proc.kill()
-            proc.wait(10)
-
-
-S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+from storage.testing import S3_ENV, start_s3_server, stop_process  # noqa: E402  (tests import them from here)
 
 
 @pytest.fixture(scope="session")
