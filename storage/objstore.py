@@ -69,6 +69,12 @@ SCRATCH_ENV = "ANTHROTAP_SCRATCH"
 RETRY_ENV = "ANTHROTAP_STORE_RETRY_S"
 _MARKER = "marker.json"
 _UPLOAD_BATCH = 32  # files per concurrent upload batch (s3fs runs each batch's PUTs at once)
+#: Stages whose entries are kept as a local read-through copy (``<scratch>/readthrough``): the
+#: decoded frames are read by mesh recovery (several passes), flow, metrics and export, and flows by
+#: every filter re-run; measured by bench/scale.py (docs/scale.md).
+READ_THROUGH = frozenset({"decode", "flow"})
+READ_THROUGH_ENV = "ANTHROTAP_READTHROUGH_MB"  # size limit of the local copies (default 4096 MB)
+_KEEP_RECENT_S = 3600.0  # a copy opened within this is never evicted (a reader may be inside it)
 
 
 def is_url(root) -> bool:
@@ -256,14 +262,17 @@ class ObjectStageCache:
             self._afs, _ = fsspec.url_to_fs(self.url, asynchronous=True, **self.options)
         return self._afs
 
-    def open(self, stage: str, key: str, verify: bool = False, full: bool = False) -> CacheEntry:
+    def open(self, stage: str, key: str, verify: bool = False, full: bool = False, copy: bool = True) -> CacheEntry:
         """Open a committed entry; raises KeyError if absent, CorruptEntry if broken.
 
         ``verify``: the store's listing of the data folder must match the marker's files and sizes
-        (one LIST); ``full`` downloads and hashes every file against the marker's checksums."""
+        (one LIST); ``full`` downloads and hashes every file against the marker's checksums.
+        ``copy``: read a :data:`READ_THROUGH` stage from this machine's local copy (fetched once)."""
         marker = self._read_marker(stage, key)
         data = f"{self._entry_dir(stage, key)}/{marker['data']}"
         where = self._url(data)
+        if copy and stage in READ_THROUGH and not full:
+            return self._open_copy(stage, key, marker, data, where)
         if verify:
             self._verify(data, marker, full, where)
         try:
@@ -274,6 +283,68 @@ class ObjectStageCache:
         except Exception as exc:
             raise CorruptEntry(f"{where}: unreadable ({exc})") from exc
         return CacheEntry(stage, key, where, group)
+
+    # -- local read-through copies ----------------------------------------------------------------
+    def _copy_dir(self, stage: str, key: str, marker: dict) -> Path:
+        store_id = hashlib.sha256(self.url.encode()).hexdigest()[:12]
+        return scratch_dir() / "readthrough" / store_id / stage / key / marker["data"]
+
+    def _open_copy(self, stage: str, key: str, marker: dict, data: str, where: str) -> CacheEntry:
+        """The entry read from this machine's copy of its (immutable) data folder: fetched once and
+        checked against the marker's checksums, or kept from this machine's own upload. The marker
+        is still read from the store each time, so a deleted or replaced entry is never served."""
+        local = self._copy_dir(stage, key, marker)
+        done = local.parent / (local.name + ".complete")
+        sizes = marker.get("sizes", {})
+        if not (done.is_file() and _sizes_match(local, sizes)):
+            self._fetch_copy(data, marker, local, where)
+        os.utime(done if done.is_file() else local, None)  # recently used: not evicted under a reader
+        from zarr.storage._fsspec import _make_async
+
+        store = _CommittedStore(_make_async(fsspec.filesystem("file")), str(local), frozenset(marker["files"]),
+                                f"{where} (local copy {local})")
+        try:
+            group = zarr.open_group(store, mode="r", zarr_format=3)
+        except CorruptEntry:
+            raise
+        except Exception as exc:
+            raise CorruptEntry(f"{where}: unreadable local copy {local} ({exc})") from exc
+        return CacheEntry(stage, key, where, group)
+
+    def _fetch_copy(self, data: str, marker: dict, local: Path, where: str) -> None:
+        tmp = local.parent / f".{local.name}.part-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir(parents=True, exist_ok=True)
+        try:
+            self.fs.invalidate_cache(data)
+            listed = self._listing(data)
+            expected = marker["files"]
+            if set(listed) != set(expected):
+                missing = sorted(set(expected) - set(listed))
+                raise CorruptEntry(f"{where}: files differ from the commit (missing {missing[:3]})")
+            names = sorted(expected)
+            self._retry("copying", self.fs.get, [f"{data}/{r}" for r in names], [str(tmp / r) for r in names])
+            for rel in names:
+                h = hashlib.sha256()
+                with open(tmp / rel, "rb") as fh:
+                    while block := fh.read(1 << 22):
+                        h.update(block)
+                if h.hexdigest() != expected[rel]:
+                    raise CorruptEntry(f"{where}: {rel} changed after commit (checksum mismatch)")
+            self._install_copy(tmp, local)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def _install_copy(self, folder: Path, local: Path) -> None:
+        """Move a complete, checked data folder into place as the local copy (another thread or
+        process that got there first wins; equal contents), then evict old copies over the limit."""
+        local.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(folder, local)
+        except OSError:
+            if not local.is_dir():
+                raise
+        (local.parent / (local.name + ".complete")).touch()
+        _evict_copies(scratch_dir() / "readthrough", float(os.environ.get(READ_THROUGH_ENV, "4096")) * 1e6)
 
     def _listing(self, data: str) -> dict[str, int]:
         found = self._retry("listing", self.fs.find, data, detail=True)
@@ -310,9 +381,10 @@ class ObjectStageCache:
             return False
 
     def get_valid(self, stage: str, key: str) -> CacheEntry | None:
-        """The entry if committed and verified; a corrupt one is deleted (to be recomputed)."""
+        """The entry if committed and verified (the store's listing: no local copy is made for a
+        hit check); a corrupt one is deleted (to be recomputed)."""
         try:
-            return self.open(stage, key, verify=True)
+            return self.open(stage, key, verify=True, copy=False)
         except KeyError:
             return None
         except CorruptEntry:
@@ -348,8 +420,10 @@ class ObjectStageCache:
             marker = {"stage": stage, "key": key, "writer": writer_id, "data": data_name, "files": files,
                       "sizes": sizes, "written": time.time(),
                       "attrs_checksum": hashlib.sha256(canonical_json(writer.attrs).encode()).hexdigest()}
-            self._commit(stage, key, data, data_name, json.dumps(marker).encode(), replace)
+            won = self._commit(stage, key, data, data_name, json.dumps(marker).encode(), replace)
             self._retry("finishing", self.fs.rm, intent)
+            if won and stage in READ_THROUGH:  # this machine's copy of what it just uploaded
+                self._install_copy(local, self._copy_dir(stage, key, marker))
         except OSError as exc:
             if exc.errno in (errno.ENOSPC, errno.EDQUOT):
                 raise CacheFull(exc.errno, f"no space left on the scratch file system at {local.parent} while "
@@ -388,7 +462,8 @@ class ObjectStageCache:
                                               f"files just uploaded to {self._url(data)} (e.g. {lost[:2]}): it lost "
                                               f"them; nothing of this entry was committed, re-run to resume")
 
-    def _commit(self, stage: str, key: str, data: str, data_name: str, marker: bytes, replace: bool) -> None:
+    def _commit(self, stage: str, key: str, data: str, data_name: str, marker: bytes, replace: bool) -> bool:
+        """Commit the marker; False if another writer of the key had committed first."""
         path = f"{self._entry_dir(stage, key)}/{_MARKER}"
         if replace:
             try:
@@ -401,10 +476,12 @@ class ObjectStageCache:
                 self._retry("retiring", self.fs.pipe_file,
                             f"{self.base}/staging/retired_{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.json",
                             json.dumps({"stage": stage, "key": key, "data": old, "started": time.time()}).encode())
-            return
+            return True
         if not self._put_if_absent(path, marker):
             # another writer of this key committed first: its entry stands, ours was never named
             self._retry("discarding a duplicate", self.fs.rm, data, recursive=True)
+            return False
+        return True
 
     def put(self, stage: str, key: str, arrays: dict | None = None, attrs: dict | None = None,
             chunks: dict | None = None, replace: bool = False) -> CacheEntry:
@@ -494,6 +571,37 @@ class ObjectStageCache:
                 self.delete(*pair)
                 removed.append(pair)
         return removed
+
+
+def _sizes_match(folder: Path, sizes: dict[str, int]) -> bool:
+    try:
+        return bool(sizes) and all((folder / rel).stat().st_size == size for rel, size in sizes.items())
+    except OSError:
+        return False
+
+
+def _evict_copies(root: Path, limit_bytes: float) -> None:
+    """Remove the least recently opened read-through copies while their total exceeds the limit,
+    never one opened within the last hour."""
+    copies = []
+    for done in root.glob("*/*/*/*.complete"):
+        folder = done.with_suffix("")
+        try:
+            used = max(done.stat().st_mtime, folder.stat().st_mtime)
+            size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        except OSError:
+            continue
+        copies.append((used, size, done, folder))
+    total = sum(c[1] for c in copies)
+    now = time.time()
+    for used, size, done, folder in sorted(copies):
+        if total <= limit_bytes:
+            break
+        if now - used < _KEEP_RECENT_S:
+            continue
+        done.unlink(missing_ok=True)
+        shutil.rmtree(folder, ignore_errors=True)
+        total -= size
 
 
 def _file_checksums_all(group_dir: Path) -> dict[str, str]:

@@ -11,7 +11,8 @@ __all__ = ["free_port", "start_s3_server", "stop_process", "S3_ENV"]
 
 #: Credentials the loopback server accepts (any non-empty pair); tests and benches put them in the
 #: environment, where the code under test reads them like real ones.
-S3_ENV = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+S3_ENV = {"AWS_ACCESS_KEY_ID": "AKIDLOOPBACKTEST0001", "AWS_SECRET_ACCESS_KEY": "loopback-secret-Zq9xW3vT7",
+          "AWS_DEFAULT_REGION": "us-east-1"}
 
 
 def free_port() -> int:

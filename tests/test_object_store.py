@@ -44,30 +44,61 @@ def test_round_trip_verify_and_listing(bucket):
 
 def test_tampered_and_vanished_chunks_are_caught(bucket):
     cache = open_cache(f"{bucket}/cache")
-    cache.put("decode", "a" * 64, {"frames": _frames()}, {"fps": 30.0})
+    cache.put("projection", "a" * 64, {"tracks": _frames()}, {})
     fs, _ = fsspec.url_to_fs(bucket)
-    data = cache.open("decode", "a" * 64).path.split("://", 1)[1]
+    data = cache.open("projection", "a" * 64).path.split("://", 1)[1]
     chunks = sorted(p for p in fs.find(data) if "/c/" in p)
     # same size, other bytes: the listing check passes, the full check does not
     blob = bytearray(fs.cat_file(chunks[0]))
     blob[-1] ^= 0xFF
     fs.pipe_file(chunks[0], bytes(blob))
-    assert cache.verify("decode", "a" * 64, full=False)
-    assert not cache.verify("decode", "a" * 64, full=True)
+    assert cache.verify("projection", "a" * 64, full=False)
+    assert not cache.verify("projection", "a" * 64, full=True)
     # a chunk removed after a reader opened the entry: reading it raises, it never reads as zeros
-    cache.put("decode", "b" * 64, {"frames": _frames(2)}, {"fps": 30.0}, chunks={"frames": (1, 32, 48, 3)})
-    entry = cache.open("decode", "b" * 64, verify=True)
+    cache.put("projection", "b" * 64, {"tracks": _frames(2)}, {}, chunks={"tracks": (1, 32, 48, 3)})
+    entry = cache.open("projection", "b" * 64, verify=True)
     data = entry.path.split("://", 1)[1]
-    fs.rm(f"{data}/frames/c/5/0/0/0")
+    fs.rm(f"{data}/tracks/c/5/0/0/0")
     with pytest.raises(EntryVanished):
-        entry.lazy("frames")[5]
-    np.testing.assert_array_equal(entry.lazy("frames")[4], _frames(2)[4])  # the rest still reads
-    assert not cache.verify("decode", "b" * 64, full=False)  # the listing no longer matches
-    assert cache.get_valid("decode", "b" * 64) is None and not cache.exists("decode", "b" * 64)  # deleted
+        entry.lazy("tracks")[5]
+    np.testing.assert_array_equal(entry.lazy("tracks")[4], _frames(2)[4])  # the rest still reads
+    assert not cache.verify("projection", "b" * 64, full=False)  # the listing no longer matches
+    assert cache.get_valid("projection", "b" * 64) is None and not cache.exists("projection", "b" * 64)  # deleted
     # a marker that does not parse
     fs.pipe_file(f"{cache.base}/entries/decode/{'c' * 64}/marker.json", b"{not json")
     with pytest.raises(CorruptEntry):
         cache.open("decode", "c" * 64)
+
+
+def test_frames_are_read_from_a_checked_local_copy(bucket, tmp_path, monkeypatch):
+    """Decoded frames (read many times per video) come from this machine's copy: the writer keeps
+    its own upload; another machine fetches it once, checked against the marker's checksums."""
+    cache = open_cache(f"{bucket}/cache")
+    cache.put("decode", "d" * 64, {"frames": _frames(3)}, {"fps": 30.0}, chunks={"frames": (1, 32, 48, 3)})
+    entry = cache.open("decode", "d" * 64, verify=True)
+    assert "local copy" in entry.group.store.where  # the writer's own upload, nothing fetched
+    np.testing.assert_array_equal(entry.array("frames"), _frames(3))
+    fs, _ = fsspec.url_to_fs(bucket)
+    data = cache.open("decode", "d" * 64, copy=False).path.split("://", 1)[1]
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "other-machine"))
+    np.testing.assert_array_equal(cache.open("decode", "d" * 64).array("frames"), _frames(3))  # fetched
+    assert list((tmp_path / "other-machine" / "readthrough").rglob("*.complete"))
+    # a chunk changed in the store (same size): a machine without a copy refuses it
+    chunk = f"{data}/frames/c/2/0/0/0"
+    blob = bytearray(fs.cat_file(chunk))
+    blob[-1] ^= 0xFF
+    fs.pipe_file(chunk, bytes(blob))
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "third-machine"))
+    with pytest.raises(CorruptEntry, match="checksum"):
+        cache.open("decode", "d" * 64)
+    # a replaced entry is read from its new data folder, never from the old copy
+    cache.put("decode", "d" * 64, {"frames": _frames(4)}, {"fps": 30.0}, replace=True)
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "other-machine"))
+    np.testing.assert_array_equal(cache.open("decode", "d" * 64).array("frames"), _frames(4))
+    # deleted from the store: gone for every machine, copy or not
+    cache.delete("decode", "d" * 64)
+    with pytest.raises(KeyError):
+        cache.open("decode", "d" * 64)
 
 
 def test_two_writers_racing_on_one_key_leave_one_whole_entry(bucket):
@@ -120,7 +151,7 @@ def test_credentials_in_the_url_are_refused(bucket):
 def test_cache_commands_on_a_store_url(bucket):
     root = f"{bucket}/cache"
     cache = open_cache(root)
-    cache.put("decode", "a" * 64, {"frames": _frames()}, {})
+    cache.put("projection", "a" * 64, {"frames": _frames()}, {})
     cache.put("mesh_recovery", "b" * 64, {"x": np.ones(4)}, {})
 
     def cli(*args):
@@ -133,10 +164,10 @@ def test_cache_commands_on_a_store_url(bucket):
     assert "total" in du.stdout and "    2 entries" in du.stdout
     assert cli("verify").returncode == 0
     fs, _ = fsspec.url_to_fs(bucket)
-    chunk = next(p for p in fs.find(cache.open("decode", "a" * 64).path.split("://", 1)[1]) if "/c/" in p)
+    chunk = next(p for p in fs.find(cache.open("projection", "a" * 64).path.split("://", 1)[1]) if "/c/" in p)
     fs.pipe_file(chunk, b"junk")
     bad = cli("verify", "--delete")
-    assert bad.returncode == 1 and "CORRUPT decode/" in bad.stderr
+    assert bad.returncode == 1 and "CORRUPT projection/" in bad.stderr
     assert [r["stage"] for r in cache.entries()] == ["mesh_recovery"]
     gc = cli("gc")  # no inputs given: nothing is referenced, everything goes
     assert gc.returncode == 0 and cache.entries() == []

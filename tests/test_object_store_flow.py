@@ -3,6 +3,7 @@ process on loopback): cold, warm and filter-only runs; two runs at once on one k
 SIGKILLed mid-upload; the store restarted mid-run. Each time nothing partial is committed and
 every committed entry verifies in full."""
 
+import json
 import os
 import subprocess
 import sys
@@ -73,6 +74,14 @@ def test_cold_warm_and_filter_only_runs_on_the_store(server, clip, bucket, tmp_p
     first = local.read_bytes()
     assert fs.exists(f"{bucket}/out/summary.json".split("://", 1)[1])
 
+    # the credentials (from the environment) appear in no summary, marker, entry or log line
+    secrets = [os.environ["AWS_SECRET_ACCESS_KEY"], os.environ["AWS_ACCESS_KEY_ID"]]
+    stored = [fs.cat_file(p) for p in fs.find(bucket.split("://", 1)[1])
+              if p.endswith((".json", ".key")) or "/out/summary" in p]
+    assert stored and not any(s.encode() in blob for s in secrets for blob in stored)
+    assert not any(s in json.dumps(cold, default=str) for s in secrets)
+    assert not any(s in line for s in secrets for line in _run_logs())
+
     warm = annotate(params)
     assert all(warm["videos"][0]["cache_hit"].values())
 
@@ -92,6 +101,17 @@ def test_cold_warm_and_filter_only_runs_on_the_store(server, clip, bucket, tmp_p
     assert {s for s, h in hits.items() if not h} == {"export"}
     fs.get_file(labels.split("://", 1)[1], str(local))
     assert local.read_bytes() == first
+
+
+def _run_logs() -> list[str]:
+    import anyio
+    from prefect.client.orchestration import get_client
+
+    async def read():
+        async with get_client() as client:
+            return [log.message for log in await client.read_logs(limit=200)]
+
+    return anyio.run(read)
 
 
 def test_two_runs_at_once_on_one_key(server, short_clip, bucket, tmp_path):
@@ -146,7 +166,8 @@ def test_store_restarted_mid_run(server, short_clip, tmp_path):
     store, url = start_s3_server(port)
     env = {**S3_ENV, "AWS_ENDPOINT_URL": url, "ANTHROTAP_SCRATCH": str(tmp_path / "scratch"),
            "ANTHROTAP_STORE_RETRY_S": "20"}
-    fs = fsspec.filesystem("s3", endpoint_url=url, key="testing", secret="testing", skip_instance_cache=True)
+    fs = fsspec.filesystem("s3", endpoint_url=url, key=S3_ENV["AWS_ACCESS_KEY_ID"], secret=S3_ENV["AWS_SECRET_ACCESS_KEY"],
+                           skip_instance_cache=True)
     fs.mkdir("restart")
     params = _params(short_clip, "s3://restart")
     run = _cli(params, server, env, wait=False, tmp=tmp_path)
@@ -166,8 +187,8 @@ def test_store_restarted_mid_run(server, short_clip, tmp_path):
         if run.returncode != 0 or failed:  # a clear error: it names the store and what it lost
             assert failed and all("s3://restart" in line for line in failed), text[-3000:]
         cache = open_cache_at(params.cache_root, env)
-        committed = {r["stage"]: r for r in cache.entries()}
-        assert "decode" not in committed or all(cache.verify(s, r["key"], full=True) for s, r in committed.items())
+        committed = {r["stage"]: r for r in cache.entries() if r["complete"]}  # a marker naming its data
+        assert all(cache.verify(s, r["key"], full=True) for s, r in committed.items())
         # nothing downstream of the lost decode entry was committed from fill values
         assert "mesh_recovery" not in committed or "decode" in committed
         again = _cli(params, server, env, tmp=tmp_path)
@@ -185,5 +206,5 @@ def open_cache_at(root, env):
     """A cache handle that talks to the server named in ``env`` (not this process's default)."""
     from storage import ObjectStageCache
 
-    return ObjectStageCache(root, {"endpoint_url": env["AWS_ENDPOINT_URL"], "key": "testing", "secret": "testing",
-                                   "skip_instance_cache": True})
+    return ObjectStageCache(root, {"endpoint_url": env["AWS_ENDPOINT_URL"], "key": env["AWS_ACCESS_KEY_ID"],
+                                   "secret": env["AWS_SECRET_ACCESS_KEY"], "skip_instance_cache": True})
