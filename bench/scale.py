@@ -9,6 +9,7 @@ harness's (in-process SQLite). Videos: rendered synthetic scenes (``person`` sty
 detector fires; 1-3 people), default mesh recovery.
 
     .venv/bin/python bench/scale.py [--videos 8] [--frames 48] [--size 320x180] [--workers 1 2 4] [--json out.json]
+    .venv/bin/python bench/scale.py --part overheads [--frames 48] [--size 320x180]
 """
 
 import argparse
@@ -35,6 +36,7 @@ class CountingRelay:
     def __init__(self, target_port: int):
         self.target = ("127.0.0.1", target_port)
         self.sent = self.received = 0  # sent: client -> store (uploads); received: store -> client
+        self.requests = 0  # HTTP requests (request lines seen client -> store)
         self._lock = threading.Lock()
         self.sock = socket.socket()
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -59,6 +61,8 @@ class CountingRelay:
                 dst.sendall(data)
                 with self._lock:
                     setattr(self, field, getattr(self, field) + len(data))
+                    if field == "sent":
+                        self.requests += data.count(b" HTTP/1.1\r\n")
         except OSError:
             pass
         finally:
@@ -70,7 +74,7 @@ class CountingRelay:
 
     def reset(self):
         with self._lock:
-            self.sent = self.received = 0
+            self.sent = self.received = self.requests = 0
 
 
 def make_videos(folder: Path, n: int, frames: int, size: tuple[int, int]) -> list[Path]:
@@ -158,15 +162,87 @@ def run_config(label, inputs, cache_root, output_root, address, n_videos):
     return row
 
 
+def overheads(args, size) -> dict:
+    """What grows with the number of machines besides the store: Prefect API requests per video
+    (a CLI run, i.e. the Prefect-worker route with a subflow and eight task runs per video, through
+    a counting relay in front of the API) and the Dask scheduler's rate on no-op tasks."""
+    from prefect.settings import get_current_settings
+    from prefect.testing.utilities import prefect_test_harness
+
+    from storage.testing import free_port
+
+    work = Path(tempfile.mkdtemp(prefix="anthrotap-bench-scale-"))
+    figures = {}
+    try:
+        videos = make_videos(work, 2, args.frames, size)
+        with prefect_test_harness(server_startup_timeout=120):
+            api = get_current_settings().api.url
+            relay = CountingRelay(int(api.rsplit(":", 1)[1].split("/")[0]))
+            env = {**os.environ, "PREFECT_API_URL": f"http://127.0.0.1:{relay.port}/api"}
+            t0 = time.perf_counter()
+            done = subprocess.run([sys.executable, "-m", "anthrotap.cli", "annotate", *map(str, videos), "--out",
+                                   str(work / "out"), "--cache", str(work / "cache")], env=env, cwd=ROOT,
+                                  capture_output=True, text=True, timeout=1200)
+            assert done.returncode == 0, done.stderr[-2000:]
+            sec = time.perf_counter() - t0
+            figures["prefect_requests_per_video"] = relay.requests // len(videos)
+            figures["prefect_bytes_per_video"] = (relay.sent + relay.received) // len(videos)
+            figures["prefect_requests_per_s_of_run"] = round(relay.requests / sec, 1)
+            print(f"Prefect API (CLI route: subflow + 8 task runs per video, {args.frames} frames at {args.size}): "
+                  f"{figures['prefect_requests_per_video']} requests and {figures['prefect_bytes_per_video'] / 1e3:.0f} kB "
+                  f"per video, {figures['prefect_requests_per_s_of_run']} requests/s while running", flush=True)
+        port = free_port()
+        address = f"tcp://127.0.0.1:{port}"
+        procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                   "--port", str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)]
+        procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                                    "--no-nanny", "--host", "127.0.0.1", "--no-dashboard", "--local-directory",
+                                    str(work / f"dask{i}")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                  for i in range(2)]
+        try:
+            from distributed import Client
+
+            with Client(address, timeout=60) as client:
+                client.wait_for_workers(2, timeout=120)
+                rates = []
+                for _ in range(3):
+                    t0 = time.perf_counter()
+                    client.gather(client.map(_noop, range(5000), pure=False))
+                    rates.append(5000 / (time.perf_counter() - t0))
+            figures["dask_noop_tasks_per_s_median"] = round(statistics.median(rates))
+            print(f"Dask scheduler: {figures['dask_noop_tasks_per_s_median']} no-op tasks/s (median of 3 x 5,000, "
+                  f"2 workers on loopback)", flush=True)
+        finally:
+            stop_cluster(procs)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return figures
+
+
+def _noop(i):
+    return i
+
+
 def main():
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # stopped like Ctrl-C: servers and workers end too
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--videos", type=int, default=8)
     parser.add_argument("--frames", type=int, default=48)
     parser.add_argument("--size", default="320x180")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
+    parser.add_argument("--part", choices=["cluster", "overheads"], default="cluster",
+                        help="cluster: videos/min, bytes and requests to the store; overheads: Prefect API requests "
+                             "per video and the Dask scheduler's task rate")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     size = tuple(int(v) for v in args.size.split("x"))
+    if args.part == "overheads":
+        figures = overheads(args, size)
+        print(json.dumps(figures, indent=1))
+        if args.json:
+            args.json.write_text(json.dumps(figures, indent=1))
+        return
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
     from prefect.settings import get_current_settings
@@ -205,11 +281,13 @@ def main():
                                      address, args.videos)
                     row["bytes_to_store_per_video"] = relay.sent // args.videos
                     row["bytes_from_store_per_video"] = relay.received // args.videos
+                    row["requests_per_video"] = relay.requests // args.videos
                     row["store_bytes_per_video"] = {
                         "cache": sum(fs.du(f"{bucket}/cache/entries", total=False).values()) // args.videos,
                         "outputs": sum(fs.du(f"{bucket}/out", total=False).values()) // args.videos}
                     print(f"  moved per video: {row['bytes_to_store_per_video'] / 1e6:.2f} MB to the store, "
-                          f"{row['bytes_from_store_per_video'] / 1e6:.2f} MB from it; stored per video "
+                          f"{row['bytes_from_store_per_video'] / 1e6:.2f} MB from it, {row['requests_per_video']} "
+                          f"requests; stored per video "
                           f"{row['store_bytes_per_video']['cache'] / 1e6:.2f} MB cache + "
                           f"{row['store_bytes_per_video']['outputs'] / 1e6:.2f} MB outputs", flush=True)
                     figures["configs"][f"s3_workers_{n}"] = row
