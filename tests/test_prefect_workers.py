@@ -87,9 +87,16 @@ def test_two_prefect_workers_annotate_one_shard_each(server, bucket, letsdance_r
                 proc.wait(30)
             except subprocess.TimeoutExpired:
                 stop_process(proc)
-    # each worker ran one of the two flow runs
-    submitted = [{str(r.id) for r in runs if str(r.id) in log.read_text()} for log in logs]
-    assert all(len(s) == 1 for s in submitted) and submitted[0] != submitted[1], submitted
+    # each worker ran one of the two flow runs (a worker may also try a run the other took first:
+    # the server refuses that submission, and the worker logs it as aborted)
+    import re
+
+    ran = []
+    for log in logs:
+        text = log.read_text()
+        ran.append(set(re.findall(r"submitting flow run '([0-9a-f-]{36})'", text))
+                   - set(re.findall(r"Aborted submission of flow run '([0-9a-f-]{36})'", text)))
+    assert sorted(map(len, ran)) == [1, 1] and ran[0] | ran[1] == {str(r.id) for r in runs}, ran
     fs, base = fsspec.url_to_fs(bucket)
     done = []
     for s in (0, 1):
