@@ -68,9 +68,16 @@ def publish(output_root, local_root: Path, files: list[Path], removed: list[Path
     for file in files:
         rel = Path(file).relative_to(local_root).as_posix()
         remote = f"{base.rstrip('/')}/{rel}"
-        fs.put_file(str(file), remote)
         fs.invalidate_cache(remote)
-        state[join(url, rel)] = _state(fs.info(remote))
+        try:
+            info = fs.info(remote)
+        except FileNotFoundError:
+            info = None
+        if not (info and _same_object(info, Path(file))):  # e.g. the video a filter-only re-run keeps
+            fs.put_file(str(file), remote)
+            fs.invalidate_cache(remote)
+            info = fs.info(remote)
+        state[join(url, rel)] = _state(info)
     for file in removed:
         remote = f"{base.rstrip('/')}/{Path(file).relative_to(local_root).as_posix()}"
         try:
@@ -78,6 +85,19 @@ def publish(output_root, local_root: Path, files: list[Path], removed: list[Path
         except FileNotFoundError:
             pass
     return state
+
+
+def _same_object(info: dict, local: Path) -> bool:
+    """The stored object has the local file's bytes: same size and an ETag equal to its MD5 (S3's
+    ETag of a single-part upload; anything else counts as different and is uploaded)."""
+    etag = str(info.get("ETag") or info.get("etag") or "").strip('"')
+    if int(info.get("size") or -1) != local.stat().st_size or len(etag) != 32:
+        return False
+    h = hashlib.md5(usedforsecurity=False)
+    with open(local, "rb") as fh:
+        while block := fh.read(1 << 22):
+            h.update(block)
+    return h.hexdigest() == etag
 
 
 def remote_stale(recorded: dict[str, dict]) -> list[str]:

@@ -171,3 +171,18 @@ def test_cache_commands_on_a_store_url(bucket):
     assert [r["stage"] for r in cache.entries()] == ["mesh_recovery"]
     gc = cli("gc")  # no inputs given: nothing is referenced, everything goes
     assert gc.returncode == 0 and cache.entries() == []
+
+
+def test_an_unreachable_store_fails_clearly_and_commits_nothing(tmp_path, monkeypatch, s3_server):
+    """No server on the port: the write is retried for ANTHROTAP_STORE_RETRY_S, then raises
+    StoreUnavailable naming the store; nothing is left in the local staging folder."""
+    from storage import StoreUnavailable
+    from storage.testing import free_port
+
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{free_port()}")  # nothing listens there
+    monkeypatch.setenv("ANTHROTAP_STORE_RETRY_S", "1")
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "scratch"))
+    cache = ObjectStageCache("s3://nowhere/cache", {"skip_instance_cache": True, "config_kwargs": {"retries": {"max_attempts": 1}}})
+    with pytest.raises(StoreUnavailable, match="s3://nowhere/cache unreachable"):
+        cache.put("decode", "u" * 64, {"frames": _frames()}, {})
+    assert not any((tmp_path / "scratch" / "staging").iterdir())

@@ -86,6 +86,8 @@ def test_cold_warm_and_filter_only_runs_on_the_store(server, clip, bucket, tmp_p
     assert all(warm["videos"][0]["cache_hit"].values())
 
     # filter-only: a new tau_dist recomputes filtering and what follows, nothing before it
+    video_out = row["outputs"]["video"].split("://", 1)[1]
+    uploaded = fs.info(video_out)["LastModified"]
     settings = params.config.model_dump()
     settings["filtering"]["tau_dist"] *= 1.5
     refiltered = annotate(params.model_copy(update={"config": type(params.config)(**settings)}))
@@ -94,6 +96,8 @@ def test_cold_warm_and_filter_only_runs_on_the_store(server, clip, bucket, tmp_p
     assert refiltered["videos"][0]["outputs"]["labels"] == labels
     fs.get_file(labels.split("://", 1)[1], str(local))
     assert local.read_bytes() != first  # the new labels were uploaded in place of the old
+    fs.invalidate_cache()
+    assert fs.info(video_out)["LastModified"] == uploaded  # the unchanged video was not uploaded again
 
     # the first setting again: all hits, but its label file was overwritten: export runs again
     back = annotate(params)
