@@ -259,7 +259,12 @@ class ObjectStageCache:
 
     def _async_fs(self):
         if self._afs is None:
-            self._afs, _ = fsspec.url_to_fs(self.url, asynchronous=True, **self.options)
+            fs, _ = fsspec.url_to_fs(self.url, asynchronous=True, **self.options)
+            if not fs.async_impl:  # e.g. memory://: Zarr's wrapper runs it in a thread
+                from zarr.storage._fsspec import _make_async
+
+                fs = _make_async(fs)
+            self._afs = fs
         return self._afs
 
     def open(self, stage: str, key: str, verify: bool = False, full: bool = False, copy: bool = True) -> CacheEntry:

@@ -130,6 +130,33 @@ def test_two_writers_racing_on_one_key_leave_one_whole_entry(bucket):
     assert len(folders) == 1 and cache.verify("flow", "r" * 64, full=True)
 
 
+def test_racing_writers_on_a_store_without_conditional_writes(tmp_path, monkeypatch):
+    """fsspec's memory store has no conditional PUT: the marker is written only if absent and read
+    back ("verified marker"). Writers racing through the commit still leave one whole entry."""
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "scratch"))
+    cache = open_cache(f"memory://race-{tmp_path.name}/cache")
+    barrier = threading.Barrier(3)
+    original = ObjectStageCache._commit
+
+    def commit_together(self, *args, **kwargs):
+        barrier.wait(timeout=30)
+        return original(self, *args, **kwargs)
+
+    ObjectStageCache._commit = commit_together
+    try:
+        threads = [threading.Thread(target=cache.put, args=("projection", "m" * 64, {"x": _frames(seed)}, {"seed": seed}))
+                   for seed in (1, 2, 3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    finally:
+        ObjectStageCache._commit = original
+    entry = cache.open("projection", "m" * 64, verify=True)
+    np.testing.assert_array_equal(entry.array("x"), _frames(entry.attrs["seed"]))  # one writer's, whole
+    assert cache.verify("projection", "m" * 64, full=True)
+
+
 def test_forced_replacement_keeps_the_old_data_for_open_readers(bucket):
     cache = open_cache(f"{bucket}/cache")
     cache.put("filtering", "f" * 64, {"keep": np.arange(5)}, {"v": 1})
