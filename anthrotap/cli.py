@@ -53,9 +53,11 @@ def demo(
 
 @app.command()
 def annotate(
-    paths: list[Path] = typer.Argument(None, help="video files or frame folders"),
+    paths: list[str] = typer.Argument(None, help="video files or frame folders (or video URLs: s3://bucket/a.mp4)"),
     letsdance: Path = typer.Option(None, help="a Let's Dance root (rgb/<category>/<clip>_<NNNN>.jpg)"),
     letsdance_fps: float = typer.Option(10.0, help="frame rate of the Let's Dance frames (AnthroTAP reads them at 10)"),
+    shard: int = typer.Option(0, min=0, help="annotate only this shard of the inputs (0 .. num_shards-1)"),
+    num_shards: int = typer.Option(1, min=1, help="split the inputs by a stable hash of each name (one shard per machine)"),
     out: str = typer.Option("outputs/annotate", help="output root: a folder or an fsspec URL (s3://bucket/prefix)"),
     cache: str = typer.Option(".cache/stages", help="stage cache root (Zarr): a folder or an fsspec URL"),
     config: Path = typer.Option(None, help="JSON file with AnnotateConfig fields (every stage's settings)"),
@@ -83,10 +85,13 @@ def annotate(
         sources += discover_letsdance(letsdance, letsdance_fps)[0]
     if not sources:
         raise typer.BadParameter("give video files, frame folders or --letsdance ROOT")
-    from flows.annotate import AnnotateParameters, annotate_sources, finish_run
+    from flows.annotate import AnnotateParameters, annotate_sources, finish_run, shard_of
 
+    if shard >= num_shards:
+        raise typer.BadParameter(f"--shard {shard} must be below --num-shards {num_shards}")
+    sources = [s for s in sources if num_shards == 1 or shard_of(s.name, num_shards) == shard]
     params = AnnotateParameters(output_root=str(out), cache_root=str(cache), config=cfg, force=list(force or []),
-                                tapvid=tapvid)
+                                tapvid=tapvid, shard=shard, num_shards=num_shards)
     import time
 
     rows, failures, start = [], [], time.perf_counter()
@@ -196,7 +201,7 @@ def cache_verify(cache: str = CACHE_OPT, delete: bool = typer.Option(False, help
 
 @cache_app.command("gc")
 def cache_gc(
-    paths: list[Path] = typer.Argument(None, help="the videos whose current entries to keep"),
+    paths: list[str] = typer.Argument(None, help="the videos whose current entries to keep (files, folders or URLs)"),
     letsdance: Path = typer.Option(None, help="a Let's Dance root whose current entries to keep"),
     letsdance_fps: float = typer.Option(10.0, help="frame rate those runs gave the Let's Dance frames"),
     out: str = typer.Option("outputs/annotate", help="output root used by those runs"),

@@ -119,7 +119,10 @@ def _run_logs() -> list[str]:
 
 
 def test_two_runs_at_once_on_one_key(server, short_clip, bucket, tmp_path):
-    params = _params(short_clip, bucket)
+    video = f"{bucket}/inputs/short.mp4"  # the CLI takes the input as a URL too
+    fs, _ = fsspec.url_to_fs(bucket)
+    fs.put_file(str(short_clip), video.split("://", 1)[1])
+    params = _params(video, bucket)
     runs = [_cli(params, server, wait=False, tmp=tmp_path) for _ in range(2)]
     for run in runs:
         run.out, run.err = run.communicate(timeout=300)
@@ -127,7 +130,7 @@ def test_two_runs_at_once_on_one_key(server, short_clip, bucket, tmp_path):
     cache = open_cache(params.cache_root)
     entries = _committed(cache)
     assert sorted(entries) == sorted(STAGES) and len(cache.entries()) == len(STAGES)
-    fs, _ = fsspec.url_to_fs(bucket)
+    assert all("short: " in run.out for run in runs)  # each run reports the video by its name
     for stage, row in entries.items():  # exactly one data folder per entry: the loser removed its own
         folders = [p for p in fs.ls(f"{cache.base}/entries/{stage}/{row['key']}") if p.endswith(".zarr")]
         assert len(folders) == 1, (stage, folders)
