@@ -302,6 +302,8 @@ class ObjectStageCache:
         done = local.parent / (local.name + ".complete")
         sizes = marker.get("sizes", {})
         if not (done.is_file() and _sizes_match(local, sizes)):
+            done.unlink(missing_ok=True)  # a partial or altered copy is replaced, never reused
+            shutil.rmtree(local, ignore_errors=True)
             self._fetch_copy(data, marker, local, where)
         os.utime(done if done.is_file() else local, None)  # recently used: not evicted under a reader
         from zarr.storage._fsspec import _make_async
@@ -407,7 +409,7 @@ class ObjectStageCache:
         data_name = f"data-{writer_id}.zarr"
         data = f"{self._entry_dir(stage, key)}/{data_name}"
         intent = f"{self.base}/staging/{stage}-{key[:16]}-{writer_id}.json"
-        uploaded = False
+        uploaded = committed = False
         try:
             writer = EntryWriter(zarr.open_group(str(local), mode="w"))
             yield writer
@@ -426,6 +428,7 @@ class ObjectStageCache:
                       "sizes": sizes, "written": time.time(),
                       "attrs_checksum": hashlib.sha256(canonical_json(writer.attrs).encode()).hexdigest()}
             won = self._commit(stage, key, data, data_name, json.dumps(marker).encode(), replace)
+            committed = True  # from here on the data folder may be named by the marker: never removed below
             self._retry("finishing", self.fs.rm, intent)
             if won and stage in READ_THROUGH:  # this machine's copy of what it just uploaded
                 self._install_copy(local, self._copy_dir(stage, key, marker))
@@ -435,7 +438,7 @@ class ObjectStageCache:
                                            f"writing stage {stage!r}: nothing of it was committed") from exc
             raise
         except BaseException:
-            if uploaded:  # our data folder is named by no marker: remove it (best effort; else clean_staging)
+            if uploaded and not committed:  # our data folder is named by no marker: remove it (else clean_staging)
                 try:
                     self.fs.rm(data, recursive=True)
                     self.fs.rm(intent)

@@ -83,6 +83,10 @@ def test_frames_are_read_from_a_checked_local_copy(bucket, tmp_path, monkeypatch
     monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "other-machine"))
     np.testing.assert_array_equal(cache.open("decode", "d" * 64).array("frames"), _frames(3))  # fetched
     assert list((tmp_path / "other-machine" / "readthrough").rglob("*.complete"))
+    # a local copy altered on disk is fetched again, not served
+    copy = next((tmp_path / "other-machine" / "readthrough").rglob("frames/c/1/0/0/0"))
+    copy.write_bytes(b"x")
+    np.testing.assert_array_equal(cache.open("decode", "d" * 64).array("frames"), _frames(3))
     # a chunk changed in the store (same size): a machine without a copy refuses it
     chunk = f"{data}/frames/c/2/0/0/0"
     blob = bytearray(fs.cat_file(chunk))
@@ -213,3 +217,19 @@ def test_an_unreachable_store_fails_clearly_and_commits_nothing(tmp_path, monkey
     with pytest.raises(StoreUnavailable, match="s3://nowhere/cache unreachable"):
         cache.put("decode", "u" * 64, {"frames": _frames()}, {})
     assert not any((tmp_path / "scratch" / "staging").iterdir())
+
+
+def test_a_failure_after_the_commit_leaves_the_committed_entry_whole(bucket, monkeypatch):
+    """The writer fails after its marker is in (here: keeping its local copy): the entry it
+    committed stays whole; only a writer that never committed removes its data folder."""
+    cache = open_cache(f"{bucket}/cache")
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("local disk gone")
+
+    monkeypatch.setattr(ObjectStageCache, "_install_copy", fail)
+    with pytest.raises(RuntimeError):
+        cache.put("decode", "w" * 64, {"frames": _frames(5)}, {"fps": 30.0})
+    monkeypatch.undo()
+    assert cache.verify("decode", "w" * 64, full=True)
+    np.testing.assert_array_equal(cache.open("decode", "w" * 64).array("frames"), _frames(5))
