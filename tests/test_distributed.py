@@ -1,7 +1,7 @@
 """Past one machine, on this one: a real ``dask scheduler`` and two ``dask worker`` processes started
 on loopback, each with its own scratch folder and nothing shared but the object store (moto's S3
 server): inputs, cache and outputs are all ``s3://`` URLs. A worker is SIGKILLed in the middle of a
-video; its video is retried on the other worker and every video is annotated once; a re-run is
+video (while it writes the flow or mesh-recovery entry); its video is retried on the other worker and every video is annotated once; a re-run is
 all cache hits."""
 
 import os
@@ -77,11 +77,12 @@ def test_videos_fan_out_to_a_dask_cluster_and_survive_a_killed_worker(server, bu
             while time.monotonic() < deadline:
                 for i, machine in enumerate(scratch):
                     staging = machine / "scratch" / "staging"
-                    if staging.is_dir() and any(p.name.startswith("mesh_recovery-") for p in staging.iterdir()):
+                    # flow streams into its staging entry while it computes (beside mesh recovery): mid-video
+                    if staging.is_dir() and any(p.name.startswith(("flow-", "mesh_recovery-")) for p in staging.iterdir()):
                         os.kill(workers[i].pid, signal.SIGKILL)  # a process this test started
                         killed["worker"] = i
                         return
-                time.sleep(0.1)
+                time.sleep(0.05)
 
         import threading
 
@@ -89,7 +90,7 @@ def test_videos_fan_out_to_a_dask_cluster_and_survive_a_killed_worker(server, bu
         watcher.start()
         summary = annotate(params)
         watcher.join()
-        assert "worker" in killed, "no worker was seen computing mesh recovery"
+        assert "worker" in killed, "no worker was seen computing flow or mesh recovery"
         assert workers[killed["worker"]].wait(10) == -signal.SIGKILL
         names = sorted(v["name"] for v in summary["videos"])
         assert names == ["part0", "part1", "part2"] and not summary["failed"], summary["failed"]  # each once
