@@ -185,8 +185,7 @@ def finish_run(rows: list[dict], failures: list[dict], skipped: list[str], secon
         summary["tapvid_dataset"] = join(params.output_root, written[-1].name) if remote else str(written[-1])
     path = write_dataset_summary(local, summary, f"summary{shard}")
     summary["summary_file"] = join(params.output_root, path.name) if remote else str(path)
-    if remote:  # the summary is written again with the URLs it names, then everything is uploaded
-        path = write_dataset_summary(local, summary, f"summary{shard}")
+    if remote:
         publish(params.output_root, local, written + [path, path.with_suffix(".png"), path.with_suffix(".png.key")])
     return summary
 

@@ -289,7 +289,42 @@ class EntryWriter:
             self._flush(name)
 
 
-class StageCache:
+class EntryChecks:
+    """What both caches (local :class:`StageCache`, :class:`storage.ObjectStageCache`) derive from
+    their ``open``, ``delete`` and ``entries``: verification, hit checks and garbage collection."""
+
+    def verify(self, stage: str, key: str, full: bool = True) -> bool:
+        try:
+            self.open(stage, key, verify=True, full=full)
+            return True
+        except (KeyError, CorruptEntry):
+            return False
+
+    def _open_for_hit(self, stage: str, key: str) -> CacheEntry:
+        return self.open(stage, key, verify=True)
+
+    def get_valid(self, stage: str, key: str) -> CacheEntry | None:
+        """The entry if committed and verified; a corrupt one is deleted (to be recomputed)."""
+        try:
+            return self._open_for_hit(stage, key)
+        except KeyError:
+            return None
+        except CorruptEntry:
+            self.delete(stage, key)
+            return None
+
+    def gc(self, keep: set[tuple[str, str]]) -> list[tuple[str, str]]:
+        """Delete every entry not in ``keep`` (pairs of stage, key); returns what was deleted."""
+        removed = []
+        for row in self.entries():
+            pair = (row["stage"], row["key"])
+            if pair not in keep:
+                self.delete(*pair)
+                removed.append(pair)
+        return removed
+
+
+class StageCache(EntryChecks):
     """The cache under one root directory."""
 
     def __init__(self, root):
@@ -381,23 +416,6 @@ class StageCache:
             time.sleep(0)
         return None
 
-    def verify(self, stage: str, key: str, full: bool = True) -> bool:
-        try:
-            self.open(stage, key, verify=True, full=full)
-            return True
-        except (KeyError, CorruptEntry):
-            return False
-
-    def get_valid(self, stage: str, key: str) -> CacheEntry | None:
-        """The entry if committed and verified; a corrupt one is deleted (to be recomputed)."""
-        try:
-            return self.open(stage, key, verify=True)
-        except KeyError:
-            return None
-        except CorruptEntry:
-            self.delete(stage, key)
-            return None
-
     def delete(self, stage: str, key: str) -> None:
         path = self.path(stage, key)
         if path.exists():
@@ -488,13 +506,3 @@ class StageCache:
                 rows.append({"stage": stage_dir.name, "key": key, "bytes": size,
                              "complete": self.exists(stage_dir.name, key)})
         return rows
-
-    def gc(self, keep: set[tuple[str, str]]) -> list[tuple[str, str]]:
-        """Delete every entry not in ``keep`` (pairs of stage, key); returns what was deleted."""
-        removed = []
-        for row in self.entries():
-            pair = (row["stage"], row["key"])
-            if pair not in keep:
-                self.delete(*pair)
-                removed.append(pair)
-        return removed

@@ -58,8 +58,8 @@ from zarr.storage import FsspecStore
 
 from anthrotap._process import process_alive
 
-from .cache import (_HOST, CacheEntry, CacheFull, CorruptEntry, EntryWriter, _failpoint, _file_checksums,
-                    _staging_owner)
+from .cache import (_HOST, CacheEntry, CacheFull, CorruptEntry, EntryChecks, EntryWriter, _failpoint,
+                    _file_checksums, _staging_owner)
 from .keys import canonical_json
 
 __all__ = ["ObjectStageCache", "EntryVanished", "StoreUnavailable", "is_url", "scratch_dir", "check_url",
@@ -163,7 +163,7 @@ class _CommittedStore(FsspecStore):
         return key in self.files
 
 
-class ObjectStageCache:
+class ObjectStageCache(EntryChecks):
     """The cache under an fsspec URL; the same interface as :class:`storage.StageCache`."""
 
     def __init__(self, root: str, storage_options: dict | None = None):
@@ -280,14 +280,7 @@ class ObjectStageCache:
             return self._open_copy(stage, key, marker, data, where)
         if verify:
             self._verify(data, marker, full, where)
-        try:
-            store = _CommittedStore(self._async_fs(), data, frozenset(marker["files"]), where)
-            group = zarr.open_group(store, mode="r", zarr_format=3)
-        except CorruptEntry:
-            raise
-        except Exception as exc:
-            raise CorruptEntry(f"{where}: unreadable ({exc})") from exc
-        return CacheEntry(stage, key, where, group)
+        return _open_committed(stage, key, self._async_fs(), data, marker, where)
 
     # -- local read-through copies ----------------------------------------------------------------
     def _copy_dir(self, stage: str, key: str, marker: dict) -> Path:
@@ -308,34 +301,19 @@ class ObjectStageCache:
         os.utime(done if done.is_file() else local, None)  # recently used: not evicted under a reader
         from zarr.storage._fsspec import _make_async
 
-        store = _CommittedStore(_make_async(fsspec.filesystem("file")), str(local), frozenset(marker["files"]),
-                                f"{where} (local copy {local})")
-        try:
-            group = zarr.open_group(store, mode="r", zarr_format=3)
-        except CorruptEntry:
-            raise
-        except Exception as exc:
-            raise CorruptEntry(f"{where}: unreadable local copy {local} ({exc})") from exc
-        return CacheEntry(stage, key, where, group)
+        return _open_committed(stage, key, _make_async(fsspec.filesystem("file")), str(local), marker, where,
+                               f" (local copy {local})")
 
     def _fetch_copy(self, data: str, marker: dict, local: Path, where: str) -> None:
         tmp = local.parent / f".{local.name}.part-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         tmp.mkdir(parents=True, exist_ok=True)
         try:
-            self.fs.invalidate_cache(data)
-            listed = self._listing(data)
-            expected = marker["files"]
-            if set(listed) != set(expected):
-                missing = sorted(set(expected) - set(listed))
-                raise CorruptEntry(f"{where}: files differ from the commit (missing {missing[:3]})")
-            names = sorted(expected)
+            self._verify(data, marker, False, where)  # names and sizes as committed (one LIST)
+            names = sorted(marker["files"])
             self._retry("copying", self.fs.get, [f"{data}/{r}" for r in names], [str(tmp / r) for r in names])
-            for rel in names:
-                h = hashlib.sha256()
-                with open(tmp / rel, "rb") as fh:
-                    while block := fh.read(1 << 22):
-                        h.update(block)
-                if h.hexdigest() != expected[rel]:
+            got = _file_checksums_all(tmp)
+            for rel, digest in marker["files"].items():
+                if got.get(rel) != digest:
                     raise CorruptEntry(f"{where}: {rel} changed after commit (checksum mismatch)")
             self._install_copy(tmp, local)
         finally:
@@ -380,23 +358,9 @@ class ObjectStageCache:
                 if not isinstance(blob, bytes) or hashlib.sha256(blob).hexdigest() != expected[rel]:
                     raise CorruptEntry(f"{where}: {rel} changed after commit (checksum mismatch)")
 
-    def verify(self, stage: str, key: str, full: bool = True) -> bool:
-        try:
-            self.open(stage, key, verify=True, full=full)
-            return True
-        except (KeyError, CorruptEntry):
-            return False
-
-    def get_valid(self, stage: str, key: str) -> CacheEntry | None:
-        """The entry if committed and verified (the store's listing: no local copy is made for a
-        hit check); a corrupt one is deleted (to be recomputed)."""
-        try:
-            return self.open(stage, key, verify=True, copy=False)
-        except KeyError:
-            return None
-        except CorruptEntry:
-            self.delete(stage, key)
-            return None
+    def _open_for_hit(self, stage: str, key: str) -> CacheEntry:
+        """A hit check verifies against the store's listing and makes no local copy."""
+        return self.open(stage, key, verify=True, copy=False)
 
     # -- writing -------------------------------------------------------------------------------
     @contextmanager
@@ -570,15 +534,19 @@ class ObjectStageCache:
                          "complete": data is not None and any(rel.startswith(data + "/") for rel in files)})
         return rows
 
-    def gc(self, keep: set[tuple[str, str]]) -> list[tuple[str, str]]:
-        """Delete every entry not in ``keep`` (pairs of stage, key); returns what was deleted."""
-        removed = []
-        for row in self.entries():
-            pair = (row["stage"], row["key"])
-            if pair not in keep:
-                self.delete(*pair)
-                removed.append(pair)
-        return removed
+
+def _open_committed(stage: str, key: str, fs, path: str, marker: dict, url: str, note: str = "") -> CacheEntry:
+    """The committed data folder at ``path`` (on ``fs``, async) as a read-only entry whose path is
+    the store ``url``; ``note`` says where it is really read from (errors name both)."""
+    where = url + note
+    try:
+        store = _CommittedStore(fs, path, frozenset(marker["files"]), where)
+        group = zarr.open_group(store, mode="r", zarr_format=3)
+    except CorruptEntry:
+        raise
+    except Exception as exc:
+        raise CorruptEntry(f"{where}: unreadable ({exc})") from exc
+    return CacheEntry(stage, key, url, group)
 
 
 def _sizes_match(folder: Path, sizes: dict[str, int]) -> bool:

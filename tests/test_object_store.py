@@ -105,11 +105,9 @@ def test_frames_are_read_from_a_checked_local_copy(bucket, tmp_path, monkeypatch
         cache.open("decode", "d" * 64)
 
 
-def test_two_writers_racing_on_one_key_leave_one_whole_entry(bucket):
-    """Both writers upload complete data; both reach the commit together (a barrier); exactly one
-    marker wins, the loser's data folder is removed, and the entry is entirely one writer's."""
-    cache = open_cache(f"{bucket}/cache")
-    barrier = threading.Barrier(2)
+def _race(cache, stage: str, key: str, seeds) -> None:
+    """One writer per seed; all reach the commit together (a barrier before ``_commit``)."""
+    barrier = threading.Barrier(len(seeds))
     original = ObjectStageCache._commit
 
     def commit_together(self, *args, **kwargs):
@@ -118,17 +116,24 @@ def test_two_writers_racing_on_one_key_leave_one_whole_entry(bucket):
 
     ObjectStageCache._commit = commit_together
     try:
-        threads = [threading.Thread(target=cache.put, args=("flow", "r" * 64, {"frames": _frames(seed)}, {"seed": seed}))
-                   for seed in (10, 20)]
+        threads = [threading.Thread(target=cache.put, args=(stage, key, {"x": _frames(seed)}, {"seed": seed}))
+                   for seed in seeds]
         for t in threads:
             t.start()
         for t in threads:
             t.join(60)
     finally:
         ObjectStageCache._commit = original
+
+
+def test_two_writers_racing_on_one_key_leave_one_whole_entry(bucket):
+    """Both writers upload complete data; both reach the commit together (a barrier); exactly one
+    marker wins, the loser's data folder is removed, and the entry is entirely one writer's."""
+    cache = open_cache(f"{bucket}/cache")
+    _race(cache, "flow", "r" * 64, (10, 20))
     entry = cache.open("flow", "r" * 64, verify=True)
     seed = entry.attrs["seed"]
-    np.testing.assert_array_equal(entry.array("frames"), _frames(seed))  # never a mix of the two
+    np.testing.assert_array_equal(entry.array("x"), _frames(seed))  # never a mix of the two
     fs, _ = fsspec.url_to_fs(bucket)
     folders = [p for p in fs.ls(f"{cache.base}/entries/flow/{'r' * 64}") if p.endswith(".zarr")]
     assert len(folders) == 1 and cache.verify("flow", "r" * 64, full=True)
@@ -139,23 +144,7 @@ def test_racing_writers_on_a_store_without_conditional_writes(tmp_path, monkeypa
     back ("verified marker"). Writers racing through the commit still leave one whole entry."""
     monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "scratch"))
     cache = open_cache(f"memory://race-{tmp_path.name}/cache")
-    barrier = threading.Barrier(3)
-    original = ObjectStageCache._commit
-
-    def commit_together(self, *args, **kwargs):
-        barrier.wait(timeout=30)
-        return original(self, *args, **kwargs)
-
-    ObjectStageCache._commit = commit_together
-    try:
-        threads = [threading.Thread(target=cache.put, args=("projection", "m" * 64, {"x": _frames(seed)}, {"seed": seed}))
-                   for seed in (1, 2, 3)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(60)
-    finally:
-        ObjectStageCache._commit = original
+    _race(cache, "projection", "m" * 64, (1, 2, 3))
     entry = cache.open("projection", "m" * 64, verify=True)
     np.testing.assert_array_equal(entry.array("x"), _frames(entry.attrs["seed"]))  # one writer's, whole
     assert cache.verify("projection", "m" * 64, full=True)
