@@ -151,38 +151,38 @@ def speed(body, repeats: int):
         steps.setdefault(name, []).append(time.perf_counter() - t0)
         return out
 
-    person_frames = []
-    for _ in range(repeats):
-        from anthrotap.mesh.silhouette import mask_pool
+    from anthrotap.mesh.silhouette import mask_pool
 
-        timed("detection, 1 tile level", detect_people, frames, fps, DetectionConfig(tile_levels=1))
-        timed("detection, 2 tile levels, no masks (before)", detect_people, frames, fps, DetectionConfig())
-        timed("detection, 2 tile levels, detector tiles (option)", detect_people, frames, fps,
-              DetectionConfig(tile_search="detector"), mask_pool())
+    def default_path(runtime: str, label: str) -> int:
+        """The stage's default steps with BlazePose on ``runtime``; returns person-frames fitted."""
+        config = DetectionConfig(runtime=runtime)
         pool = mask_pool()
-        det = timed("detection, 2 tile levels, masks (default)", detect_people, frames, fps, DetectionConfig(), pool)
-        tracks = timed("tracking", track_people, det, TrackingConfig(min_track_frames=2))
-        tracks, _ = timed("crop re-runs", recover_missed, frames, tracks, None, None, pool)
-        tracks, _ = timed("re-linking", relink_tracks, frames, tracks)
+        det = timed(f"{label}: detection, 2 tile levels, masks", detect_people, frames, fps, config, pool)
+        tracks = timed(f"{label}: tracking", track_people, det, TrackingConfig(min_track_frames=2))
+        tracks, _ = timed(f"{label}: crop re-runs", recover_missed, frames, tracks, config, None, pool)
+        tracks, _ = timed(f"{label}: re-linking", relink_tracks, frames, tracks)
         tracks = drop_short_tracks(tracks, 10, TrackingConfig().min_height_px)
-        tracks, _ = timed("left/right repair", repair_left_right, tracks)
-        timed("silhouette masks re-run (before)", person_silhouettes, frames, tracks)
-        sil = timed("silhouette masks from the detection runs (default)", person_silhouettes, frames, tracks, None, None, pool)
+        tracks, _ = timed(f"{label}: left/right repair", repair_left_right, tracks)
+        sil = timed(f"{label}: silhouette masks from the detection runs", person_silhouettes, frames, tracks, None, None,
+                    pool)
         sel = BLAZEPOSE_TO_FIT
-        timed("fitting (with silhouettes)", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel],
-              tracks.world[:, :, sel], tracks.observed, tracks.span, K, body, None, sil)
-        timed("fitting without silhouettes", fit_people, tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel],
-              tracks.world[:, :, sel], tracks.observed, tracks.span, K, body)
-        person_frames.append(int(tracks.observed.sum()))
-    out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames),
-           "person_frames": int(np.median(person_frames))}
-    total = sum(v for k, v in out["seconds"].items() if k not in ("detection, 1 tile level",
-                                                                  "detection, 2 tile levels, no masks (before)",
-                                                                  "detection, 2 tile levels, detector tiles (option)",
-                                                                  "fitting without silhouettes",
-                                                                  "silhouette masks re-run (before)"))
-    out["seconds_total_default"] = total
-    out["person_frames_per_s_end_to_end"] = out["person_frames"] / total
+        timed(f"{label}: fitting (with silhouettes)", fit_people, tracks.keypoints[:, :, sel],
+              tracks.confidence[:, :, sel], tracks.world[:, :, sel], tracks.observed, tracks.span, K, body, None, sil)
+        return int(tracks.observed.sum())
+
+    person_frames: dict[str, list] = {}
+    for _ in range(repeats):
+        for runtime, label in (("mediapipe", "mediapipe graph (before)"), ("litert", "LiteRT (default)")):
+            person_frames.setdefault(label, []).append(default_path(runtime, label))
+        timed("mediapipe graph: detection, detector tiles (option)", detect_people, frames, fps,
+              DetectionConfig(runtime="mediapipe", tile_search="detector"), mask_pool())
+        timed("LiteRT: detection, detector tiles (option)", detect_people, frames, fps,
+              DetectionConfig(tile_search="detector"), mask_pool())
+    out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames)}
+    for label, counts in person_frames.items():
+        total = sum(v for k, v in out["seconds"].items() if k.startswith(label + ":"))
+        out[label] = {"person_frames": int(np.median(counts)), "seconds_total": total,
+                      "person_frames_per_s_end_to_end": float(np.median(counts)) / total}
     scene = generate_scene(SceneConfig(n_people=2, n_frames=120, seed=2), body)
     km = KeypointModel(body)
     k3 = np.stack([km.from_vertices(scene.vertices[p]) for p in range(2)])
@@ -209,15 +209,20 @@ def main():
     parser.add_argument("--json", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--runtime", choices=["litert", "mediapipe"], default="litert",
+                        help="BlazePose runtime for the synthetic and real parts (DetectionConfig.runtime)")
     args = parser.parse_args()
     body = load_body_model()
     ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))
     report = {}
+    from anthrotap.mesh.detect import DetectionConfig
+
+    mesh_config = MeshRecoveryConfig(detection=DetectionConfig(runtime=args.runtime))
     if "synthetic" in args.part:
         rows = []
         for fps in args.fps:
             for name in args.scenes:
-                rows.append(synthetic(body, name, SCENES[name], args.frames, fps, ids, MeshRecoveryConfig()))
+                rows.append(synthetic(body, name, SCENES[name], args.frames, fps, ids, mesh_config))
                 print(f"{name} at {fps:g} fps: {json.dumps({k: v for k, v in rows[-1].items() if k not in ('fit', 'oracle')})}",
                       flush=True)
         print(f"\nSynthetic scenes ({args.frames} frames, 640x360, 'person' style; label figures after filtering; "

@@ -173,6 +173,10 @@ def model_files(stage: str, config: AnnotateConfig) -> dict[str, str]:
         from anthrotap.mesh.pose_bundle import default_bundle_path
 
         files["pose_bundle"] = str(default_bundle_path())
+        if config.mesh_recovery.detection.runtime == "litert":  # the wheel's tflite files, read directly
+            from anthrotap.mesh.blazepose import model_files as blazepose_files
+
+            files.update({f"blazepose/{p.name}": str(p) for p in blazepose_files()})
     return files
 
 

@@ -57,6 +57,12 @@ class DetectionConfig(BaseModel):
         "person detector alone, the landmarker then only on the tiles where it saw someone no other run found "
         "('detector': 10-25% faster detection, but it found fewer people in the synthetic crowd, "
         "docs/mesh_recovery.md)")
+    detect_every: int = Field(4, ge=1, description="LiteRT runtime: the person detector runs on the whole frame every "
+                              "n-th frame and whenever a tracked person was lost (people are tracked in between)")
+    runtime: Literal["litert", "mediapipe"] = Field(
+        "litert", description="how BlazePose's two models run: 'litert' (the LiteRT interpreter with mediapipe's pre- "
+        "and post-processing written out, anthrotap.mesh.blazepose: about twice as fast) or 'mediapipe' (its Tasks "
+        "PoseLandmarker graph)")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -118,19 +124,27 @@ class MaskPool:
     def entry(self, person, mask: np.ndarray, mask_to_frame: tuple[float, float, float]):
         """The (box, square, mask) entry :meth:`add` keeps, without keeping it (a small copy: the
         model's full-size mask can go); None when the person has no box."""
+        k, ox, oy = mask_to_frame
+        # frame = (mask + 0.5) / k - 0.5 + o
+        A = np.array([[1 / k, 0, 0.5 / k - 0.5 + ox], [0, 1 / k, 0.5 / k - 0.5 + oy]], np.float64)
+        return self.entry_affine(person, mask, A)
+
+    def entry_affine(self, person, mask: np.ndarray, mask_to_frame: np.ndarray):
+        """:meth:`entry` for a mask over any affine image of the frame: ``mask_to_frame`` (2, 3)
+        maps mask pixel (u, v) to frame pixel (a rotated ROI's crop, :mod:`anthrotap.mesh.blazepose`)."""
         box = keypoint_boxes(person[0], person[1])
         if not np.isfinite(box).all():
             return None
         x0, y0, x1, y1 = (float(v) for v in box)
         size = max(x1 - x0, y1 - y0, 8.0) * self.scale
         left, top = (x0 + x1 - size) / 2, (y0 + y1 - size) / 2
-        k, ox, oy = mask_to_frame
         S = self.side
-        # destination pixel u covers frame x = left + (u + 0.5) size / S - 0.5, i.e. mask
-        # x = (frame x - ox + 0.5) k - 0.5: an affine map from the square to the mask
-        a = size / S * k
-        M = np.array([[a, 0, (left + 0.5 * size / S - ox) * k - 0.5],
-                      [0, a, (top + 0.5 * size / S - oy) * k - 0.5]], np.float64)
+        # destination pixel u covers frame x = left + (u + 0.5) size / S - 0.5; the mask pixel
+        # there is mask_to_frame^-1 of it: one affine from the square to the mask
+        square_to_frame = np.array([[size / S, 0, left + 0.5 * size / S - 0.5],
+                                    [0, size / S, top + 0.5 * size / S - 0.5], [0, 0, 1]], np.float64)
+        frame_to_mask = np.linalg.inv(np.vstack([np.asarray(mask_to_frame, np.float64), [0, 0, 1]]))
+        M = (frame_to_mask @ square_to_frame)[:2]
         out = cv2.warpAffine(np.asarray(mask, np.float32), M, (S, S), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         square = np.array([left, top, left + size, top + size], np.float32)
@@ -207,6 +221,131 @@ def _people(result, scale_xy: np.ndarray, offset_xy: np.ndarray) -> list:
     return people
 
 
+def _litert(config: DetectionConfig, threads: int | None = None):
+    from .blazepose import BlazePose
+
+    return BlazePose(threads or worker_threads(), config.min_detection_confidence, config.min_presence_confidence)
+
+
+def _in_frame(pose, k: float, ox: float, oy: float, keep_mask: bool):
+    """A :class:`~anthrotap.mesh.blazepose.Pose` found in an image whose pixel p lies at frame
+    pixel (p + 0.5) k - 0.5 + o -> ((xy, confidence, world) in frame pixels, mask-to-frame affine
+    (2, 3) or None)."""
+    xy = ((pose.xy + 0.5) * k - 0.5 + np.array([ox, oy])).astype(np.float32)
+    if not keep_mask or pose.mask is None:
+        return (xy, pose.visibility, pose.world), None
+    A = pose.roi.crop_to_image(pose.mask.shape[0])  # mask pixel -> image pixel
+    A = np.concatenate([A[:, :2] * k, (A[:, 2:] + 0.5) * k - 0.5 + np.array([[ox], [oy]])], 1)
+    return (xy, pose.visibility, pose.world), A
+
+
+def _litert_pass(frames, config: DetectionConfig, masks: "MaskPool | None", tile_frames, tiles) -> list:
+    """Detection on the LiteRT runtime: one pass over the frames that tracks everyone it finds.
+
+    Each frame: the landmark model on the ROIs the previous frame's people give (kept while its
+    pose flag reaches ``min_tracking_confidence``); the person detector on the whole frame every
+    ``detect_every``-th frame and whenever a tracked person was lost; on the tile frames, the
+    detector on each scheduled tile. The landmark model runs on each detection whose hip centre is
+    not within a third of its circle's radius of a person already found in this frame (the
+    detector's circle is centred on the hips), always on the full frame (a tile-cut person is seen
+    whole), at the working scale (``max_side``), or at the source resolution when the ROI is at
+    most twice the model's input there. People found in tiles are tracked on like any other, so a
+    small person found once is followed frame by frame. At most ``num_poses``, most present first.
+    Returns per frame [(xy (33, 2), confidence (33,), world (33, 3))] in pixels of ``frames``.
+    """
+    from .blazepose import Roi
+
+    T, H, W, _ = frames.shape
+    scale = min(1.0, config.max_side / max(H, W))
+    size = (max(1, round(W * scale)), max(1, round(H * scale)))
+    k = W / size[0]  # working pixel p lies at frame pixel (p + 0.5) k - 0.5
+    bp = _litert(config)
+    tile_set = set(tile_frames)
+    keep_mask = masks is not None
+
+    def run(full, work, roi):
+        """Landmarks for a ROI in frame pixels: on the source frame when it is small there."""
+        if scale == 1.0 or roi.size <= 512:
+            return bp.landmarks(full, roi, keep_mask), 1.0
+        small = Roi((roi.cx + 0.5) / k - 0.5, (roi.cy + 0.5) / k - 0.5, roi.size / k, roi.rotation)
+        return bp.landmarks(work, small, keep_mask), k
+
+    def in_frame(pose, kk):
+        """(pose in frame pixels, the same Roi in frame pixels, mask affine)."""
+        person, A = _in_frame(pose, kk, 0.0, 0.0, keep_mask)
+        nr = pose.next_roi
+        nxt = Roi((nr.cx + 0.5) * kk - 0.5, (nr.cy + 0.5) * kk - 0.5, nr.size * kk, nr.rotation)
+        return person, nxt, A, pose
+
+    def is_new(cx, cy, r, found):
+        return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
+
+    per_frame, tracked = [], []
+    for t in range(T):
+        full = frames[t]
+        work = full if scale == 1.0 else cv2.resize(full, size, interpolation=cv2.INTER_AREA)
+        found = []  # (person, next roi, mask affine, pose)
+        for roi in tracked:
+            pose, kk = run(full, work, roi)
+            if pose is not None and pose.presence >= config.min_tracking_confidence:
+                found.append(in_frame(pose, kk))
+        found = _distinct(found)
+        lost = len(found) < len(tracked)
+        rois = []  # (roi in frame pixels, circle radius)
+        if not tracked or lost or t % config.detect_every == 0:
+            rois += [(Roi((r.cx + 0.5) * k - 0.5, (r.cy + 0.5) * k - 0.5, r.size * k, r.rotation), r.size * k / 2.5)
+                     for r, _ in bp.detect(work)]
+        if t in tile_set:
+            side_full = min(H, W)
+            for left, top, side in tiles:
+                if not _scheduled(t, side, side_full, config):
+                    continue
+                tile = full[top:top + side, left:left + side]
+                if side > config.max_side:
+                    tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
+                kt = side / tile.shape[1]
+                rois += [(Roi(left + (r.cx + 0.5) * kt - 0.5, top + (r.cy + 0.5) * kt - 0.5, r.size * kt, r.rotation),
+                          r.size * kt / 2.5) for r, _ in bp.detect(tile)]
+        for roi, radius in rois:
+            if len(found) >= config.num_poses:
+                break
+            if not is_new(roi.cx, roi.cy, radius, [f[0] for f in found]):
+                continue
+            pose, kk = run(full, work, roi)
+            if pose is not None:
+                found = _distinct(found + [in_frame(pose, kk)])
+        found = found[:config.num_poses]
+        tracked = [f[1] for f in found]
+        people = []
+        for person, _, A, pose in found:
+            people.append(person)
+            if A is not None:
+                masks.add_entry(t, masks.entry_affine(person, pose.mask, A))
+        per_frame.append(people)
+    return per_frame
+
+
+def _hip_centre(xy, c):
+    """(x, y) between the hips, or the landmark box's centre when the hips are unsure."""
+    L, R = _HIPS
+    if min(c[L], c[R]) >= 0.3:
+        return (xy[L] + xy[R]) / 2
+    box = keypoint_boxes(xy, c)
+    return ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2) if np.isfinite(box).all() else (np.inf, np.inf)
+
+
+def _distinct(found: list) -> list:
+    """Found people (person, ...) tuples less the ones whose landmark box overlaps a more present
+    one's by IoU > 0.5 (two ROIs that converged on one person), most present first."""
+    out, boxes = [], []
+    for f in sorted(found, key=lambda f: -f[3].presence):
+        box = keypoint_boxes(f[0][0], f[0][1])
+        if np.isfinite(box).all() and all(box_iou(b, box) <= 0.5 for b in boxes):
+            out.append(f)
+            boxes.append(box)
+    return out
+
+
 def detect_people(frames, fps: float, config: DetectionConfig | None = None, masks: "MaskPool | None" = None) -> Detections:
     """Detect people and landmarks in every frame (mediapipe VIDEO mode, which also tracks).
 
@@ -230,10 +369,15 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
         if tiles else []
     # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
     # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
+    if config.runtime == "litert":
+        detections = Detections.from_lists(_litert_pass(frames, config, masks, tile_frames, tiles))
+        detections.masks = masks
+        return detections
     pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
     try:
         search = _tile_detections if config.tile_search == "detector" else _tile_candidates
         _import_mediapipe()  # here, not in two threads at once (mediapipe's protobuf modules import in a cycle)
+        # LiteRT: each of the two threads gets one interpreter thread when both run
         searched = pool.submit(search, frames, tile_frames, tiles, config, masks) if pool else None
         per_frame = []
         with _landmarker(config, video_mode=True, num_poses=config.num_poses, masks=masks is not None) as landmarker:
@@ -280,13 +424,34 @@ def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]
     return out
 
 
+def _litert_tiles(frames, tile_frames, tiles, config: DetectionConfig, masks, only, threads) -> dict:
+    """:func:`_tile_candidates` on the LiteRT runtime (detector, then landmarks on each detection)."""
+    bp = _litert(config, threads)
+    out = {}
+    for t in tile_frames:
+        frame, found, sources = frames[t], [], []
+        full = min(frame.shape[:2])
+        for i, (left, top, side) in enumerate(tiles):
+            if not _scheduled(t, side, full, config) if only is None else i not in only.get(t, ()):
+                continue
+            tile = frame[top:top + side, left:left + side]
+            if side > config.max_side:
+                tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
+            for pose in bp.find(tile, config.num_poses, masks is not None):
+                person, A = _in_frame(pose, side / tile.shape[1], float(left), float(top), masks is not None)
+                found.append(person)
+                sources.append(masks.entry_affine(person, pose.mask, A) if A is not None else None)
+        out[t] = (found, sources)
+    return out
+
+
 def _scheduled(t: int, side: int, full: int, config: DetectionConfig) -> bool:
     """Whether a tile of this side is searched in frame t (small tiles every small_tile_every-th frame)."""
     return not (t % config.small_tile_every if side < full else t % config.tile_every)
 
 
 def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: "MaskPool | None" = None,
-                     only: dict | None = None) -> dict:
+                     only: dict | None = None, threads: int | None = None) -> dict:
     """Frame index -> (people found in its tiles (tile order), in pixels of the frame; per person
     its :meth:`MaskPool.entry` for ``masks``, or None). ``only``: frame -> the tile indices to
     search there (default: every tile the schedule gives). Masks are cut to the pool's small
@@ -295,6 +460,8 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
     out = {}
     if not tile_frames:  # no model to load
         return out
+    if config.runtime == "litert":
+        return _litert_tiles(frames, tile_frames, tiles, config, masks, only, threads)
     with _landmarker(config, video_mode=False, num_poses=config.num_poses, masks=masks is not None) as still:
         for t in tile_frames:
             frame, found, sources = frames[t], [], []
@@ -388,13 +555,30 @@ def _pose_detector(min_score: float):
     return SolutionBase(graph_config=graph, outputs=["detections"])
 
 
-def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks=None) -> dict:
+def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks=None,
+                     threads: int | None = None) -> dict:
     """Frame index -> person circles (tile index, cx, cy, r) px found in its tiles by BlazePose's
     detector alone: its first two keypoints, the hip centre and a point on the circle around the
     whole body. ``masks`` is not read (the signature is :func:`_tile_candidates`': the landmarker
     pass on the chosen tiles keeps the masks)."""
     out = {}
     if not tile_frames:
+        return out
+    if config.runtime == "litert":
+        bp = _litert(config, threads)
+        for t in tile_frames:
+            frame, found = frames[t], []
+            full = min(frame.shape[:2])
+            for i, (left, top, side) in enumerate(tiles):
+                if not _scheduled(t, side, full, config):
+                    continue
+                tile = frame[top:top + side, left:left + side]
+                if side > config.max_side:
+                    tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
+                k = side / tile.shape[1]
+                for roi, _ in bp.detect(tile):  # the ROI is centred on the hips, 2.5 circle radii wide
+                    found.append((i, left + (roi.cx + 0.5) * k - 0.5, top + (roi.cy + 0.5) * k - 0.5, roi.size / 2.5 * k))
+            out[t] = found
         return out
     detector = _pose_detector(config.min_detection_confidence)
     try:
@@ -446,7 +630,7 @@ def _landmark_tiles(frames, tiles, config: DetectionConfig, masks: "MaskPool | N
     if n <= 1:
         return _tile_candidates(frames, frames_needed, tiles, config, masks, only)
     with ThreadPoolExecutor(n) as pool:
-        parts = pool.map(lambda part: _tile_candidates(frames, part, tiles, config, masks, only),
+        parts = pool.map(lambda part: _tile_candidates(frames, part, tiles, config, masks, only, threads=1),
                          [frames_needed[i::n] for i in range(n)])
         out = {}
         for part in parts:
@@ -507,11 +691,15 @@ class CropDetector:
         self._landmarker = None
 
     def __enter__(self) -> "CropDetector":
-        self._landmarker = _landmarker(self.config, video_mode=False, num_poses=1, masks=self.masks is not None)
+        if self.config.runtime == "litert":
+            self._landmarker = _litert(self.config)
+        else:
+            self._landmarker = _landmarker(self.config, video_mode=False, num_poses=1, masks=self.masks is not None)
         return self
 
     def __exit__(self, *exc) -> None:
-        self._landmarker.close()
+        if self.config.runtime != "litert":
+            self._landmarker.close()
 
     def detect(self, t: int, box):
         """Find one person in frame t near ``box`` (4,) x0, y0, x1, y1 pixels.
@@ -525,6 +713,14 @@ class CropDetector:
             return None
         crop, left, top, size = square
         self.crops_run += 1
+        if self.config.runtime == "litert":
+            poses = self._landmarker.find(crop, 1, self.masks is not None)
+            if not poses:
+                return None
+            person, A = _in_frame(poses[0], size / crop.shape[0], float(left), float(top), self.masks is not None)
+            if A is not None:
+                self.masks.add_entry(t, self.masks.entry_affine(person, poses[0].mask, A))
+            return person
         result = self._landmarker.detect(_mp_image(crop))
         people = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
         _add_masks(self.masks, t, result, people, (self.config.crop_side / size, float(left), float(top)))
