@@ -82,3 +82,29 @@ def test_detector_matches_mediapipe(images):
     # resampling differs slightly; on one real frame weighted NMS merges differently: size 60% off)
     assert np.median(hip) < 1.5 and np.median(size) < 0.02 and np.median(score) < 0.02, \
         (np.round(hip, 2), np.round(size, 3), np.round(score, 3))
+
+
+def test_litert_pass_follows_rendered_person(body):
+    """runtime='litert': the one-pass detection finds the rendered person in every frame, its
+    landmark box on the body drawn by the renderer's vertices (projected here with the scene's
+    own pinhole, not the pipeline's)."""
+    from anthrotap.mesh.boxes import box_iou, keypoint_boxes
+    from anthrotap.mesh.silhouette import mask_pool
+
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=16, seed=2, fps=10), body)
+    video = render_scene(scene, body.rest_vertices, style="person")
+    pool = mask_pool()
+    det = D.detect_people(video, scene.config.fps, D.DetectionConfig(runtime="litert"), pool)
+    K = scene.intrinsics
+    ious = []
+    for t in range(16):
+        assert det.count[t] >= 1, t
+        v = scene.vertices[0, t]
+        x = K.fx * v[:, 0] / v[:, 2] + K.cx
+        y = K.fy * v[:, 1] / v[:, 2] + K.cy
+        truth = np.array([x.min(), y.min(), x.max(), y.max()])
+        boxes = [keypoint_boxes(det.keypoints[t, m], det.confidence[t, m]) for m in range(det.count[t])]
+        ious.append(max(box_iou(b, truth) for b in boxes))
+        assert pool.best(t, boxes[int(np.argmax([box_iou(b, truth) for b in boxes]))], 0.5) is not None, t
+    # landmark boxes (joints) sit inside the vertex box: measured IoU median ~0.75
+    assert np.median(ious) > 0.6 and min(ious) > 0.4, np.round(ious, 2)

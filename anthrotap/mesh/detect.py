@@ -59,10 +59,15 @@ class DetectionConfig(BaseModel):
         "docs/mesh_recovery.md)")
     detect_every: int = Field(4, ge=1, description="LiteRT runtime: the person detector runs on the whole frame every "
                               "n-th frame and whenever a tracked person was lost (people are tracked in between)")
+    reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
+                               "its landmarks give when that ROI's centre moved by more than this share of its side "
+                               "(or its side changed by more than twice the share)")
     runtime: Literal["litert", "mediapipe"] = Field(
-        "litert", description="how BlazePose's two models run: 'litert' (the LiteRT interpreter with mediapipe's pre- "
-        "and post-processing written out, anthrotap.mesh.blazepose: about twice as fast) or 'mediapipe' (its Tasks "
-        "PoseLandmarker graph)")
+        "mediapipe", description="how BlazePose's two models run: 'mediapipe' (its Tasks PoseLandmarker graph: VIDEO "
+        "pass, tiles and crops through the IMAGE-mode landmarker) or 'litert' (the LiteRT interpreter with mediapipe's "
+        "pre- and post-processing written out, anthrotap.mesh.blazepose, and one pass that tracks everyone found: "
+        "~2x faster and better on the synthetic multi-person scenes, but on the real 4-camera video it keeps false "
+        "and duplicate people, docs/mesh_recovery.md; an option until that is fixed)")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -263,12 +268,28 @@ def _litert_pass(frames, config: DetectionConfig, masks: "MaskPool | None", tile
     tile_set = set(tile_frames)
     keep_mask = masks is not None
 
-    def run(full, work, roi):
-        """Landmarks for a ROI in frame pixels: on the source frame when it is small there."""
+    def once(full, work, roi):
         if scale == 1.0 or roi.size <= 512:
             return bp.landmarks(full, roi, keep_mask), 1.0
         small = Roi((roi.cx + 0.5) / k - 0.5, (roi.cy + 0.5) / k - 0.5, roi.size / k, roi.rotation)
         return bp.landmarks(work, small, keep_mask), k
+
+    def run(full, work, roi):
+        """Landmarks for a ROI in frame pixels: on the source frame when it is small there; run
+        again on the ROI the landmarks give when that one moved off the first (fast motion, a
+        coarse detection), so the landmarks come from a ROI centred on the person."""
+        pose, kk = once(full, work, roi)
+        if pose is None:
+            return pose, kk
+        nr = pose.next_roi  # in the pixels the model ran on
+        r = Roi((roi.cx + 0.5) / kk - 0.5, (roi.cy + 0.5) / kk - 0.5, roi.size / kk, roi.rotation)
+        if np.hypot(nr.cx - r.cx, nr.cy - r.cy) > config.reroi_shift * r.size or \
+                abs(np.log(nr.size / r.size)) > np.log(1 + 2 * config.reroi_shift):
+            again, k2 = once(full, work, Roi((nr.cx + 0.5) * kk - 0.5, (nr.cy + 0.5) * kk - 0.5, nr.size * kk,
+                                              nr.rotation))
+            if again is not None:
+                return again, k2
+        return pose, kk
 
     def in_frame(pose, kk):
         """(pose in frame pixels, the same Roi in frame pixels, mask affine)."""
