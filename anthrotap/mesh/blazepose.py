@@ -7,7 +7,7 @@ model on that ROI warped to 256 x 256; visibility and presence through a sigmoid
 refined on the model's heatmap; world landmarks turned by the ROI's rotation; the next frame's
 ROI from the two auxiliary landmarks), run through the LiteRT interpreter (``ai-edge-litert``)
 without mediapipe's graph runtime, which costs about twice the models' own time per call
-(docs/performance.md). Checked against mediapipe's own ``PoseLandmarker`` on real frames
+(docs/mesh_recovery.md). Checked against mediapipe's own ``PoseLandmarker`` on real frames
 (tests/test_blazepose.py).
 
 Coordinates: image pixels, x right, y down, pixel centres at integer coordinates.
