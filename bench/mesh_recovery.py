@@ -176,8 +176,6 @@ def speed(body, repeats: int):
             person_frames.setdefault(label, []).append(default_path(runtime, label))
         timed("mediapipe graph: detection, detector tiles (option)", detect_people, frames, fps,
               DetectionConfig(runtime="mediapipe", tile_search="detector"), mask_pool())
-        timed("LiteRT: detection, detector tiles (option)", detect_people, frames, fps,
-              DetectionConfig(tile_search="detector"), mask_pool())
     out = {"seconds": {k: float(np.median(v)) for k, v in steps.items()}, "frames": len(frames)}
     for label, counts in person_frames.items():
         total = sum(v for k, v in out["seconds"].items() if k.startswith(label + ":"))

@@ -53,7 +53,7 @@ class DetectionConfig(BaseModel):
     small_tile_every: int = Field(8, ge=1, description="levels 2 and up are searched every n-th frame only; crop "
                                   "re-runs fill the frames between")
     tile_search: Literal["landmarker", "detector"] = Field(
-        "landmarker", description="tiles through the whole landmarker ('landmarker'); or first through BlazePose's "
+        "landmarker", description="(mediapipe runtime) tiles through the whole landmarker ('landmarker'); or first through BlazePose's "
         "person detector alone, the landmarker then only on the tiles where it saw someone no other run found "
         "('detector': 10-25% faster detection, but it found fewer people in the synthetic crowd, "
         "docs/mesh_recovery.md)")
@@ -398,7 +398,6 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
     try:
         search = _tile_detections if config.tile_search == "detector" else _tile_candidates
         _import_mediapipe()  # here, not in two threads at once (mediapipe's protobuf modules import in a cycle)
-        # LiteRT: each of the two threads gets one interpreter thread when both run
         searched = pool.submit(search, frames, tile_frames, tiles, config, masks) if pool else None
         per_frame = []
         with _landmarker(config, video_mode=True, num_poses=config.num_poses, masks=masks is not None) as landmarker:
@@ -445,34 +444,13 @@ def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]
     return out
 
 
-def _litert_tiles(frames, tile_frames, tiles, config: DetectionConfig, masks, only, threads) -> dict:
-    """:func:`_tile_candidates` on the LiteRT runtime (detector, then landmarks on each detection)."""
-    bp = _litert(config, threads)
-    out = {}
-    for t in tile_frames:
-        frame, found, sources = frames[t], [], []
-        full = min(frame.shape[:2])
-        for i, (left, top, side) in enumerate(tiles):
-            if not _scheduled(t, side, full, config) if only is None else i not in only.get(t, ()):
-                continue
-            tile = frame[top:top + side, left:left + side]
-            if side > config.max_side:
-                tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
-            for pose in bp.find(tile, config.num_poses, masks is not None):
-                person, A = _in_frame(pose, side / tile.shape[1], float(left), float(top), masks is not None)
-                found.append(person)
-                sources.append(masks.entry_affine(person, pose.mask, A) if A is not None else None)
-        out[t] = (found, sources)
-    return out
-
-
 def _scheduled(t: int, side: int, full: int, config: DetectionConfig) -> bool:
     """Whether a tile of this side is searched in frame t (small tiles every small_tile_every-th frame)."""
     return not (t % config.small_tile_every if side < full else t % config.tile_every)
 
 
 def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: "MaskPool | None" = None,
-                     only: dict | None = None, threads: int | None = None) -> dict:
+                     only: dict | None = None) -> dict:
     """Frame index -> (people found in its tiles (tile order), in pixels of the frame; per person
     its :meth:`MaskPool.entry` for ``masks``, or None). ``only``: frame -> the tile indices to
     search there (default: every tile the schedule gives). Masks are cut to the pool's small
@@ -481,8 +459,6 @@ def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionCon
     out = {}
     if not tile_frames:  # no model to load
         return out
-    if config.runtime == "litert":
-        return _litert_tiles(frames, tile_frames, tiles, config, masks, only, threads)
     with _landmarker(config, video_mode=False, num_poses=config.num_poses, masks=masks is not None) as still:
         for t in tile_frames:
             frame, found, sources = frames[t], [], []
@@ -576,30 +552,13 @@ def _pose_detector(min_score: float):
     return SolutionBase(graph_config=graph, outputs=["detections"])
 
 
-def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks=None,
-                     threads: int | None = None) -> dict:
+def _tile_detections(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks=None) -> dict:
     """Frame index -> person circles (tile index, cx, cy, r) px found in its tiles by BlazePose's
     detector alone: its first two keypoints, the hip centre and a point on the circle around the
     whole body. ``masks`` is not read (the signature is :func:`_tile_candidates`': the landmarker
     pass on the chosen tiles keeps the masks)."""
     out = {}
     if not tile_frames:
-        return out
-    if config.runtime == "litert":
-        bp = _litert(config, threads)
-        for t in tile_frames:
-            frame, found = frames[t], []
-            full = min(frame.shape[:2])
-            for i, (left, top, side) in enumerate(tiles):
-                if not _scheduled(t, side, full, config):
-                    continue
-                tile = frame[top:top + side, left:left + side]
-                if side > config.max_side:
-                    tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
-                k = side / tile.shape[1]
-                for roi, _ in bp.detect(tile):  # the ROI is centred on the hips, 2.5 circle radii wide
-                    found.append((i, left + (roi.cx + 0.5) * k - 0.5, top + (roi.cy + 0.5) * k - 0.5, roi.size / 2.5 * k))
-            out[t] = found
         return out
     detector = _pose_detector(config.min_detection_confidence)
     try:
@@ -651,7 +610,7 @@ def _landmark_tiles(frames, tiles, config: DetectionConfig, masks: "MaskPool | N
     if n <= 1:
         return _tile_candidates(frames, frames_needed, tiles, config, masks, only)
     with ThreadPoolExecutor(n) as pool:
-        parts = pool.map(lambda part: _tile_candidates(frames, part, tiles, config, masks, only, threads=1),
+        parts = pool.map(lambda part: _tile_candidates(frames, part, tiles, config, masks, only),
                          [frames_needed[i::n] for i in range(n)])
         out = {}
         for part in parts:
