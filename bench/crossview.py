@@ -321,6 +321,8 @@ def main() -> None:
     parser.add_argument("--mesh-settings", type=json.loads, default={},
                         help='MeshRecoveryConfig fields as JSON, e.g. \'{"reid": {"enabled": false}}\'')
     parser.add_argument("--filter-settings", type=json.loads, default={}, help="FilterParams fields as JSON")
+    parser.add_argument("--offsets", type=int, nargs=4, help="use these frame offsets instead of finding them "
+                        "(a diagnostic: separates the labels' quality from the offset search)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     if args.views:
@@ -337,10 +339,14 @@ def main() -> None:
     factor = H / cams_full[0].size_wh[1]  # decoded height / 1920
     cams = [cam.scaled(factor) for cam in cams_full]
     scale256 = 256.0 / max(int(v) for v in views["v0_size"])
-    seeds = seed_tracks(views, cams, [0] * 4)
-    offsets, table = find_offsets_joint(views, cams, seeds)
-    seeds = seed_tracks(views, cams, offsets)  # again, in sync
-    offsets, table = find_offsets_joint(views, cams, seeds)
+    if args.offsets:
+        offsets, table = list(args.offsets), {}
+        seeds = seed_tracks(views, cams, offsets)
+    else:
+        seeds = seed_tracks(views, cams, [0] * 4)
+        offsets, table = find_offsets_joint(views, cams, seeds)
+        seeds = seed_tracks(views, cams, offsets)  # again, in sync
+        offsets, table = find_offsets_joint(views, cams, seeds)
     pts, lab, chosen = subject_labels(views, cams, scale256, args.match_px, offsets, seeds)
     near = sorted(table.items(), key=lambda kv: kv[1])[:5]
     report = {

@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from .._checks import as_frames
 from .._process import worker_threads
 from .boxes import box_iou, box_overlap, keypoint_boxes
-from .landmarks import BLAZEPOSE_NAMES
+from .landmarks import BLAZEPOSE_FLIP, BLAZEPOSE_NAMES
 from .pose_bundle import ensure_pose_bundle
 
 __all__ = ["DetectionConfig", "Detections", "detect_people", "CropDetector", "MaskPool"]
@@ -62,6 +62,8 @@ class DetectionConfig(BaseModel):
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
+    smooth_landmarks: bool = Field(True, description="LiteRT runtime: smooth each tracked person's landmarks over time "
+                                   "with mediapipe's VIDEO-mode one-euro filter (its settings for pose)")
     runtime: Literal["litert", "mediapipe"] = Field(
         "mediapipe", description="how BlazePose's two models run: 'mediapipe' (its Tasks PoseLandmarker graph: VIDEO "
         "pass, tiles and crops through the IMAGE-mode landmarker) or 'litert' (the LiteRT interpreter with mediapipe's "
@@ -244,7 +246,7 @@ def _in_frame(pose, k: float, ox: float, oy: float, keep_mask: bool):
     return (xy, pose.visibility, pose.world), A
 
 
-def _litert_pass(frames, config: DetectionConfig, masks: "MaskPool | None", tile_frames, tiles) -> list:
+def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool | None", tile_frames, tiles) -> list:
     """Detection on the LiteRT runtime: one pass over the frames that tracks everyone it finds.
 
     Each frame: the landmark model on the ROIs the previous frame's people give (kept while its
@@ -253,7 +255,8 @@ def _litert_pass(frames, config: DetectionConfig, masks: "MaskPool | None", tile
     detector on each scheduled tile. The landmark model runs on each detection whose hip centre is
     not within a third of its circle's radius of a person already found in this frame (the
     detector's circle is centred on the hips), always on the full frame (a tile-cut person is seen
-    whole), at the working scale (``max_side``), or at the source resolution when the ROI is at
+    whole); its result is kept unless most of the smaller of its landmark box and a found person's
+    lies in the other (a ROI on part of someone), at the working scale (``max_side``), or at the source resolution when the ROI is at
     most twice the model's input there. People found in tiles are tracked on like any other, so a
     small person found once is followed frame by frame. At most ``num_poses``, most present first.
     Returns per frame [(xy (33, 2), confidence (33,), world (33, 3))] in pixels of ``frames``.
@@ -305,11 +308,11 @@ def _litert_pass(frames, config: DetectionConfig, masks: "MaskPool | None", tile
     for t in range(T):
         full = frames[t]
         work = full if scale == 1.0 else cv2.resize(full, size, interpolation=cv2.INTER_AREA)
-        found = []  # (person, next roi, mask affine, pose)
-        for roi in tracked:
+        found = []  # (person, next roi, mask affine, pose, smoothing filters or None)
+        for roi, filters in tracked:
             pose, kk = run(full, work, roi)
             if pose is not None and pose.presence >= config.min_tracking_confidence:
-                found.append(in_frame(pose, kk))
+                found.append(in_frame(pose, kk) + (filters,))
         found = _distinct(found)
         lost = len(found) < len(tracked)
         rois = []  # (roi in frame pixels, circle radius)
@@ -333,17 +336,77 @@ def _litert_pass(frames, config: DetectionConfig, masks: "MaskPool | None", tile
             if not is_new(roi.cx, roi.cy, radius, [f[0] for f in found]):
                 continue
             pose, kk = run(full, work, roi)
-            if pose is not None:
-                found = _distinct(found + [in_frame(pose, kk)])
+            if pose is None:
+                continue
+            new = in_frame(pose, kk) + (None,)
+            box = keypoint_boxes(new[0][0], new[0][1])
+            # a new person must not lie mostly inside (or around) one already found: a ROI on part
+            # of a person (the legs) gives a partial duplicate whose IoU with the whole is small
+            if np.isfinite(box).all() and all(box_overlap(box, keypoint_boxes(f[0][0], f[0][1])) < 0.5 for f in found):
+                found = _distinct(found + [new])
         found = found[:config.num_poses]
-        tracked = [f[1] for f in found]
+        tracked = []
         people = []
-        for person, _, A, pose in found:
+        for person, nxt, A, pose, filters in found:
+            filters = filters or (_OneEuro(0.05, 80.0), _OneEuro(0.1, 40.0))
+            if filters[0].raw is not None:
+                # BlazePose swaps left and right for runs of frames: keep the labelling the
+                # previous frame had (the whole track's orientation is decided later, per track)
+                person = _keep_sides(person, filters[0].raw)
+            xy, c, w = person
+            box = keypoint_boxes(xy, np.ones(len(xy), np.float32))
+            scale_px = max(float((box[2] - box[0] + box[3] - box[1]) / 2), 1e-3)
+            smooth_xy, smooth_w = filters[0](xy, fps, 1.0 / scale_px), filters[1](w, fps)
+            if config.smooth_landmarks:  # mediapipe's VIDEO-mode landmark smoothing, per tracked person
+                person = (smooth_xy.astype(np.float32), c, smooth_w.astype(np.float32))
+            tracked.append((nxt, filters))
             people.append(person)
             if A is not None:
                 masks.add_entry(t, masks.entry_affine(person, pose.mask, A))
         per_frame.append(people)
     return per_frame
+
+
+_BODY = np.arange(11, 33)  # shoulders to feet: the landmarks a left-right swap moves
+
+
+def _keep_sides(person, previous: np.ndarray):
+    """``person`` (xy (33, 2), confidence, world) with left and right exchanged when the exchanged
+    body landmarks lie nearer ``previous`` (33, 2) (the same person's last frame) than as given,
+    by a clear margin (a side-on person, whose sides coincide, is left alone)."""
+    xy, c, w = person
+    as_given = np.linalg.norm(xy[_BODY] - previous[_BODY], axis=1).mean()
+    swapped = np.linalg.norm(xy[BLAZEPOSE_FLIP][_BODY] - previous[_BODY], axis=1).mean()
+    if swapped < 0.6 * as_given:
+        return xy[BLAZEPOSE_FLIP], c[BLAZEPOSE_FLIP], w[BLAZEPOSE_FLIP]
+    return person
+
+
+class _OneEuro:
+    """mediapipe's one-euro filter of landmarks (LandmarksSmoothingCalculator), one person's: the
+    cutoff grows with the filtered speed (``value_scale`` times the change per second), so slow
+    jitter is smoothed and fast motion is not delayed. Pose settings: image landmarks min_cutoff
+    0.05 Hz, beta 80, speed in object sizes per second; world landmarks 0.1 Hz, beta 40."""
+
+    def __init__(self, min_cutoff: float, beta: float, derivative_cutoff: float = 1.0):
+        self.min_cutoff, self.beta, self.derivative_cutoff = min_cutoff, beta, derivative_cutoff
+        self.value = self.raw = self.speed = None
+
+    @staticmethod
+    def _alpha(cutoff, rate: float):
+        return 1.0 / (1.0 + rate / (2 * np.pi * cutoff))
+
+    def __call__(self, value: np.ndarray, rate: float, value_scale: float = 1.0) -> np.ndarray:
+        value = np.asarray(value, np.float64)
+        if self.value is None:
+            self.value, self.raw, self.speed = value.copy(), value.copy(), np.zeros_like(value)
+            return value
+        a = self._alpha(self.derivative_cutoff, rate)
+        self.speed = a * (value - self.raw) * value_scale * rate + (1 - a) * self.speed
+        a = self._alpha(self.min_cutoff + self.beta * np.abs(self.speed), rate)
+        self.value = a * value + (1 - a) * self.value
+        self.raw = value
+        return self.value
 
 
 def _hip_centre(xy, c):
@@ -391,7 +454,7 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
     # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
     # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
     if config.runtime == "litert":
-        detections = Detections.from_lists(_litert_pass(frames, config, masks, tile_frames, tiles))
+        detections = Detections.from_lists(_litert_pass(frames, fps, config, masks, tile_frames, tiles))
         detections.masks = masks
         return detections
     pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
