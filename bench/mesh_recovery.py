@@ -172,7 +172,7 @@ def speed(body, repeats: int):
 
     person_frames: dict[str, list] = {}
     for _ in range(repeats):
-        for runtime, label in (("mediapipe", "mediapipe graph (default)"), ("litert", "LiteRT one pass (option)")):
+        for runtime, label in (("mediapipe", "mediapipe graph (before)"), ("litert", "LiteRT one pass (default)")):
             person_frames.setdefault(label, []).append(default_path(runtime, label))
         timed("mediapipe graph: detection, detector tiles (option)", detect_people, frames, fps,
               DetectionConfig(runtime="mediapipe", tile_search="detector"), mask_pool())
@@ -207,7 +207,7 @@ def main():
     parser.add_argument("--json", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--runtime", choices=["litert", "mediapipe"], default="mediapipe",
+    parser.add_argument("--runtime", choices=["litert", "mediapipe"], default="litert",
                         help="BlazePose runtime for the synthetic and real parts (DetectionConfig.runtime)")
     args = parser.parse_args()
     body = load_body_model()

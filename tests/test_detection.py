@@ -75,18 +75,21 @@ def test_threads_do_not_change_detections_or_crop_reruns(clip, monkeypatch):
 
     frames, fps = clip
     frames = frames[:40]
-    runs = []
-    for threads in ("1", "2"):
-        monkeypatch.setenv(THREADS_ENV, threads)
-        det = detect_people(frames, fps)
-        tracks, stats = recover_missed(frames, track_people(det))
-        runs.append((det, tracks, stats))
-    (d1, t1, s1), (d2, t2, s2) = runs
-    np.testing.assert_array_equal(d1.count, d2.count)
-    np.testing.assert_array_equal(d1.keypoints, d2.keypoints)
-    np.testing.assert_array_equal(t1.observed, t2.observed)
-    np.testing.assert_array_equal(t1.keypoints, t2.keypoints)
-    assert s1 == s2 and s1["crops"] > 0
+    for runtime in ("mediapipe", "litert"):  # LiteRT: the interpreters' thread count
+        config = DetectionConfig(runtime=runtime)
+        runs = []
+        for threads in ("1", "2"):
+            monkeypatch.setenv(THREADS_ENV, threads)
+            det = detect_people(frames, fps, config)
+            tracks, stats = recover_missed(frames, track_people(det), config)
+            runs.append((det, tracks, stats))
+        (d1, t1, s1), (d2, t2, s2) = runs
+        np.testing.assert_array_equal(d1.count, d2.count)
+        np.testing.assert_array_equal(d1.keypoints, d2.keypoints)
+        np.testing.assert_array_equal(t1.observed, t2.observed)
+        np.testing.assert_array_equal(t1.keypoints, t2.keypoints)
+        # the mediapipe route leaves gaps the crops fill; the LiteRT pass tracks through these 40 frames
+        assert s1 == s2 and (s1["crops"] > 0 or runtime == "litert")
 
 
 def test_tile_detector_circles_lie_on_the_people(clip, detections):

@@ -62,14 +62,16 @@ class DetectionConfig(BaseModel):
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
+    max_swap_s: float = Field(0.5, ge=0, description="LiteRT runtime: a left-right swap of a tracked person's landmarks "
+                              "that is swapped back within this many seconds is undone")
     smooth_landmarks: bool = Field(True, description="LiteRT runtime: smooth each tracked person's landmarks over time "
                                    "with mediapipe's VIDEO-mode one-euro filter (its settings for pose)")
     runtime: Literal["litert", "mediapipe"] = Field(
-        "mediapipe", description="how BlazePose's two models run: 'mediapipe' (its Tasks PoseLandmarker graph: VIDEO "
-        "pass, tiles and crops through the IMAGE-mode landmarker) or 'litert' (the LiteRT interpreter with mediapipe's "
-        "pre- and post-processing written out, anthrotap.mesh.blazepose, and one pass that tracks everyone found: "
-        "~2x faster and better on the synthetic multi-person scenes, but on the real 4-camera video it keeps false "
-        "and duplicate people, docs/mesh_recovery.md; an option until that is fixed)")
+        "litert", description="how BlazePose's two models run: 'litert' (the LiteRT interpreter with mediapipe's pre- "
+        "and post-processing written out, anthrotap.mesh.blazepose, and one pass that tracks everyone it finds, "
+        "smooths each person's landmarks and undoes brief left-right swaps) or 'mediapipe' (its Tasks "
+        "PoseLandmarker graph: VIDEO pass, tiles and crops through the IMAGE-mode landmarker; the default before "
+        "2026-12-15). docs/mesh_recovery.md compares them")
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
@@ -304,15 +306,15 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
     def is_new(cx, cy, r, found):
         return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
 
-    per_frame, tracked = [], []
+    records, chains, tracked = [], [], []  # per frame [(person, mask affine, pose)]; chains [(t, i)]
     for t in range(T):
         full = frames[t]
         work = full if scale == 1.0 else cv2.resize(full, size, interpolation=cv2.INTER_AREA)
-        found = []  # (person, next roi, mask affine, pose, smoothing filters or None)
-        for roi, filters in tracked:
+        found = []  # (person, next roi, mask affine, pose, chain id or None)
+        for roi, chain in tracked:
             pose, kk = run(full, work, roi)
             if pose is not None and pose.presence >= config.min_tracking_confidence:
-                found.append(in_frame(pose, kk) + (filters,))
+                found.append(in_frame(pose, kk) + (chain,))
         found = _distinct(found)
         lost = len(found) < len(tracked)
         rois = []  # (roi in frame pixels, circle radius)
@@ -346,40 +348,73 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
                 found = _distinct(found + [new])
         found = found[:config.num_poses]
         tracked = []
-        people = []
-        for person, nxt, A, pose, filters in found:
-            filters = filters or (_OneEuro(0.05, 80.0), _OneEuro(0.1, 40.0))
-            if filters[0].raw is not None:
-                # BlazePose swaps left and right for runs of frames: keep the labelling the
-                # previous frame had (the whole track's orientation is decided later, per track)
-                person = _keep_sides(person, filters[0].raw)
-            xy, c, w = person
-            box = keypoint_boxes(xy, np.ones(len(xy), np.float32))
-            scale_px = max(float((box[2] - box[0] + box[3] - box[1]) / 2), 1e-3)
-            smooth_xy, smooth_w = filters[0](xy, fps, 1.0 / scale_px), filters[1](w, fps)
-            if config.smooth_landmarks:  # mediapipe's VIDEO-mode landmark smoothing, per tracked person
-                person = (smooth_xy.astype(np.float32), c, smooth_w.astype(np.float32))
-            tracked.append((nxt, filters))
-            people.append(person)
+        for i, (person, nxt, A, pose, chain) in enumerate(found):
+            if chain is None or chain in [c for _, c in tracked]:  # a new person (or a ROI two took)
+                chain = len(chains)
+                chains.append([])
+            chains[chain].append((t, i))
+            tracked.append((nxt, chain))
+        records.append([(person, A, pose) for person, _, A, pose, _ in found])
+    # per chain (one person followed ROI to ROI): BlazePose's brief left-right swaps undone, then
+    # mediapipe's VIDEO-mode smoothing
+    people = [[r[0] for r in frame] for frame in records]
+    for chain in chains:
+        _settle_chain(people, chain, fps, config)
+    per_frame = []
+    for t, frame in enumerate(records):
+        per_frame.append(people[t])
+        for person, (_, A, pose) in zip(people[t], frame):
             if A is not None:
                 masks.add_entry(t, masks.entry_affine(person, pose.mask, A))
-        per_frame.append(people)
     return per_frame
+
+
+def _settle_chain(people: list, chain: list, fps: float, config: DetectionConfig) -> None:
+    """One chain's landmarks in place (``people[t][i]`` for (t, i) in ``chain``): a left-right
+    swap against the previous frame that is swapped back within ``max_swap_s`` is undone (BlazePose
+    mislabelling a run of frames; a longer run is kept: the person may have turned round, and
+    the track's orientation is decided later, mesh/orientation.py), then one-euro smoothing."""
+    longest = max(1, int(round(config.max_swap_s * fps)))
+    flipped = np.zeros(len(chain), bool)  # landmark labelling differs from the chain's first frame
+    for j in range(1, len(chain)):
+        (t0, i0), (t1, i1) = chain[j - 1], chain[j]
+        flipped[j] = flipped[j - 1] ^ _sides_swapped(people[t1][i1][0], people[t0][i0][0])
+    while True:  # the shortest run bounded on both sides, if short enough, is an error: undo it
+        edges = [0] + [j for j in range(1, len(chain)) if flipped[j] != flipped[j - 1]] + [len(chain)]
+        inner = [(k - j, j, k) for j, k in zip(edges[:-1], edges[1:]) if j > 0 and k < len(chain)]
+        if not inner or min(inner)[0] > longest:
+            break
+        _, j, k = min(inner)
+        for t, i in chain[j:k]:
+            xy, c, w = people[t][i]
+            people[t][i] = (xy[BLAZEPOSE_FLIP], c[BLAZEPOSE_FLIP], w[BLAZEPOSE_FLIP])
+        flipped[j:k] = ~flipped[j:k]
+    if not config.smooth_landmarks:
+        return
+    filters = (_OneEuro(0.05, 80.0), _OneEuro(0.1, 40.0))
+    previous = None
+    for j, (t, i) in enumerate(chain):
+        xy, c, w = people[t][i]
+        if previous is not None and _sides_swapped(xy, previous):
+            for f in filters:  # a kept relabelling: the filters follow it instead of blending the sides
+                f.relabel(BLAZEPOSE_FLIP)
+        previous = xy
+        box = keypoint_boxes(xy, np.ones(len(xy), np.float32))
+        scale_px = max(float((box[2] - box[0] + box[3] - box[1]) / 2), 1e-3)
+        people[t][i] = (filters[0](xy, fps, 1.0 / scale_px).astype(np.float32), c,
+                        filters[1](w, fps).astype(np.float32))
 
 
 _BODY = np.arange(11, 33)  # shoulders to feet: the landmarks a left-right swap moves
 
 
-def _keep_sides(person, previous: np.ndarray):
-    """``person`` (xy (33, 2), confidence, world) with left and right exchanged when the exchanged
-    body landmarks lie nearer ``previous`` (33, 2) (the same person's last frame) than as given,
-    by a clear margin (a side-on person, whose sides coincide, is left alone)."""
-    xy, c, w = person
+def _sides_swapped(xy: np.ndarray, previous: np.ndarray) -> bool:
+    """Whether landmarks ``xy`` (33, 2) have left and right exchanged against ``previous`` (the
+    same person's last frame): the exchanged body landmarks lie nearer it than as given, by a
+    clear margin (a side-on person, whose sides coincide, is never counted as swapped)."""
     as_given = np.linalg.norm(xy[_BODY] - previous[_BODY], axis=1).mean()
     swapped = np.linalg.norm(xy[BLAZEPOSE_FLIP][_BODY] - previous[_BODY], axis=1).mean()
-    if swapped < 0.6 * as_given:
-        return xy[BLAZEPOSE_FLIP], c[BLAZEPOSE_FLIP], w[BLAZEPOSE_FLIP]
-    return person
+    return bool(swapped < 0.6 * as_given)
 
 
 class _OneEuro:
@@ -395,6 +430,11 @@ class _OneEuro:
     @staticmethod
     def _alpha(cutoff, rate: float):
         return 1.0 / (1.0 + rate / (2 * np.pi * cutoff))
+
+    def relabel(self, order: np.ndarray) -> None:
+        """Renumber the landmarks the state holds (state i becomes state ``order[i]``'s)."""
+        if self.value is not None:
+            self.value, self.raw, self.speed = self.value[order], self.raw[order], self.speed[order]
 
     def __call__(self, value: np.ndarray, rate: float, value_scale: float = 1.0) -> np.ndarray:
         value = np.asarray(value, np.float64)
