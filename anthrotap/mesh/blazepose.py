@@ -52,7 +52,7 @@ def _anchors() -> np.ndarray:
         j = i
         while j < len(strides) and strides[j] == strides[i]:
             j += 1
-        n = _DET_SIZE // strides[i] if _DET_SIZE % strides[i] == 0 else int(np.ceil(_DET_SIZE / strides[i]))
+        n = _DET_SIZE // strides[i]
         per_cell = 2 * (j - i)
         ys, xs = np.meshgrid((np.arange(n) + 0.5) / n, (np.arange(n) + 0.5) / n, indexing="ij")
         cells = np.stack([xs.ravel(), ys.ravel()], 1)
@@ -97,12 +97,10 @@ class Roi:
         rotation = rotation - 2 * np.pi * np.floor((rotation + np.pi) / (2 * np.pi))
         return cls(float(x0), float(y0), float(2 * np.hypot(x1 - x0, y1 - y0) * scale), float(rotation))
 
-    def box(self) -> np.ndarray:
-        """(4,) x0, y0, x1, y1 of the axis-aligned box round the square."""
-        A = self.to_image(1)
-        corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-        p = corners @ A[:, :2].T + A[:, 2]
-        return np.array([p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()])
+    def scaled(self, k: float, ox: float = 0.0, oy: float = 0.0) -> "Roi":
+        """This ROI in an image where this one's pixel p lies at (p + 0.5) k - 0.5 + o (a resized
+        or cropped copy's pixels -> the frame's: k = frame px per image px)."""
+        return Roi((self.cx + 0.5) * k - 0.5 + ox, (self.cy + 0.5) * k - 0.5 + oy, self.size * k, self.rotation)
 
 
 @dataclass
@@ -116,10 +114,6 @@ class Pose:
     next_roi: Roi  #: this person's ROI for the next frame (from the auxiliary landmarks)
     roi: Roi  #: the ROI the landmarks were found in
     mask: np.ndarray | None = None  #: (256, 256) float32 in [0, 1] over the ROI's crop, or None
-
-    def person(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(xy, confidence, world) as :mod:`anthrotap.mesh.detect` keeps people."""
-        return self.xy, self.visibility, self.world
 
 
 def _sigmoid(x):
@@ -152,7 +146,6 @@ class BlazePose:
         self._det_boxes, self._det_scores = det_out["Identity"], det_out["Identity_1"]
         self._lmk_ids = [lmk_out[f"Identity{s}"] for s in ("", "_1", "_2", "_3", "_4")]
         self._anchors = _anchors()
-        self.runs = {"detector": 0, "landmarks": 0}
 
     # -- detector ---------------------------------------------------------------------------
     def detect(self, image: np.ndarray) -> list[tuple[Roi, float]]:
@@ -169,7 +162,6 @@ class BlazePose:
         x = tensor.astype(np.float32)[None] / 127.5 - 1.0
         self._det.set_tensor(self._det_in, x)
         self._det.invoke()
-        self.runs["detector"] += 1
         raw = self._det.get_tensor(self._det_boxes)[0].astype(np.float64)
         score = _sigmoid(np.clip(self._det.get_tensor(self._det_scores)[0, :, 0].astype(np.float64), -100, 100))
         keep = np.flatnonzero(score >= self.min_detection)
@@ -181,9 +173,10 @@ class BlazePose:
         boxes = np.stack([cx - r[:, 2] / 2, cy - r[:, 3] / 2, cx + r[:, 2] / 2, cy + r[:, 3] / 2], 1)
         kps = r[:, 4:12].reshape(-1, 4, 2) + a[:, None, :]
         found = _weighted_nms(boxes, kps, score[keep], 0.3)
+        A = whole.to_image(_DET_SIZE)  # tensor coordinates -> image pixels (letterbox removed)
         out = []
-        for box, kp, sc in found:
-            px = (kp * _DET_SIZE) @ whole.to_image(_DET_SIZE)[:, :2].T + whole.to_image(_DET_SIZE)[:, 2]
+        for _, kp, sc in found:
+            px = (kp * _DET_SIZE) @ A[:, :2].T + A[:, 2]
             out.append((Roi.from_points(px[0], px[1]), float(sc)))
         return out
 
@@ -196,7 +189,6 @@ class BlazePose:
                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
         self._lmk.set_tensor(self._lmk_in, crop.astype(np.float32)[None] / 255.0)
         self._lmk.invoke()
-        self.runs["landmarks"] += 1
         lm_raw, flag, seg, heat, world_raw = (self._lmk.get_tensor(i)[0] for i in self._lmk_ids)
         presence = float(np.asarray(flag).ravel()[0])
         if not presence >= self.min_presence:

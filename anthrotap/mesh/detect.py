@@ -257,14 +257,14 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
     detector on each scheduled tile. The landmark model runs on each detection whose hip centre is
     not within a third of its circle's radius of a person already found in this frame (the
     detector's circle is centred on the hips), always on the full frame (a tile-cut person is seen
-    whole); its result is kept unless most of the smaller of its landmark box and a found person's
-    lies in the other (a ROI on part of someone), at the working scale (``max_side``), or at the source resolution when the ROI is at
-    most twice the model's input there. People found in tiles are tracked on like any other, so a
-    small person found once is followed frame by frame. At most ``num_poses``, most present first.
-    Returns per frame [(xy (33, 2), confidence (33,), world (33, 3))] in pixels of ``frames``.
+    whole): at the working scale (``max_side``), or at the source resolution when the ROI is at
+    most twice the model's input there. Its result is kept unless most of the smaller of its
+    landmark box and a found person's lies in the other (a ROI on part of someone). People found
+    in tiles are tracked on like any other, so a small person found once is followed frame by
+    frame. At most ``num_poses``, most present first. Per chain of ROIs, :func:`_settle_chain`
+    undoes brief left-right swaps and smooths. Returns per frame [(xy (33, 2), confidence (33,),
+    world (33, 3))] in pixels of ``frames``.
     """
-    from .blazepose import Roi
-
     T, H, W, _ = frames.shape
     scale = min(1.0, config.max_side / max(H, W))
     size = (max(1, round(W * scale)), max(1, round(H * scale)))
@@ -276,8 +276,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
     def once(full, work, roi):
         if scale == 1.0 or roi.size <= 512:
             return bp.landmarks(full, roi, keep_mask), 1.0
-        small = Roi((roi.cx + 0.5) / k - 0.5, (roi.cy + 0.5) / k - 0.5, roi.size / k, roi.rotation)
-        return bp.landmarks(work, small, keep_mask), k
+        return bp.landmarks(work, roi.scaled(1 / k), keep_mask), k
 
     def run(full, work, roi):
         """Landmarks for a ROI in frame pixels: on the source frame when it is small there; run
@@ -286,12 +285,10 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         pose, kk = once(full, work, roi)
         if pose is None:
             return pose, kk
-        nr = pose.next_roi  # in the pixels the model ran on
-        r = Roi((roi.cx + 0.5) / kk - 0.5, (roi.cy + 0.5) / kk - 0.5, roi.size / kk, roi.rotation)
+        nr, r = pose.next_roi, roi.scaled(1 / kk)  # both in the pixels the model ran on
         if np.hypot(nr.cx - r.cx, nr.cy - r.cy) > config.reroi_shift * r.size or \
                 abs(np.log(nr.size / r.size)) > np.log(1 + 2 * config.reroi_shift):
-            again, k2 = once(full, work, Roi((nr.cx + 0.5) * kk - 0.5, (nr.cy + 0.5) * kk - 0.5, nr.size * kk,
-                                              nr.rotation))
+            again, k2 = once(full, work, nr.scaled(kk))
             if again is not None:
                 return again, k2
         return pose, kk
@@ -299,9 +296,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
     def in_frame(pose, kk):
         """(pose in frame pixels, the same Roi in frame pixels, mask affine)."""
         person, A = _in_frame(pose, kk, 0.0, 0.0, keep_mask)
-        nr = pose.next_roi
-        nxt = Roi((nr.cx + 0.5) * kk - 0.5, (nr.cy + 0.5) * kk - 0.5, nr.size * kk, nr.rotation)
-        return person, nxt, A, pose
+        return person, pose.next_roi.scaled(kk), A, pose
 
     def is_new(cx, cy, r, found):
         return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
@@ -319,8 +314,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         lost = len(found) < len(tracked)
         rois = []  # (roi in frame pixels, circle radius)
         if not tracked or lost or t % config.detect_every == 0:
-            rois += [(Roi((r.cx + 0.5) * k - 0.5, (r.cy + 0.5) * k - 0.5, r.size * k, r.rotation), r.size * k / 2.5)
-                     for r, _ in bp.detect(work)]
+            rois += [(r.scaled(k), r.size * k / 2.5) for r, _ in bp.detect(work)]
         if t in tile_set:
             side_full = min(H, W)
             for left, top, side in tiles:
@@ -330,8 +324,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
                 if side > config.max_side:
                     tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
                 kt = side / tile.shape[1]
-                rois += [(Roi(left + (r.cx + 0.5) * kt - 0.5, top + (r.cy + 0.5) * kt - 0.5, r.size * kt, r.rotation),
-                          r.size * kt / 2.5) for r, _ in bp.detect(tile)]
+                rois += [(r.scaled(kt, left, top), r.size * kt / 2.5) for r, _ in bp.detect(tile)]
         for roi, radius in rois:
             if len(found) >= config.num_poses:
                 break
@@ -349,7 +342,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         found = found[:config.num_poses]
         tracked = []
         for i, (person, nxt, A, pose, chain) in enumerate(found):
-            if chain is None or chain in [c for _, c in tracked]:  # a new person (or a ROI two took)
+            if chain is None:  # a new person
                 chain = len(chains)
                 chains.append([])
             chains[chain].append((t, i))
@@ -471,7 +464,8 @@ def _distinct(found: list) -> list:
 
 
 def detect_people(frames, fps: float, config: DetectionConfig | None = None, masks: "MaskPool | None" = None) -> Detections:
-    """Detect people and landmarks in every frame (mediapipe VIDEO mode, which also tracks).
+    """Detect people and landmarks in every frame (``config.runtime``: LiteRT one pass, or
+    mediapipe's VIDEO mode; both track people between frames).
 
     Parameters
     ----------
@@ -491,12 +485,12 @@ def detect_people(frames, fps: float, config: DetectionConfig | None = None, mas
     small = any(side < min(H, W) for *_, side in tiles)
     tile_frames = sorted(set(range(0, T, config.tile_every)) | (set(range(0, T, config.small_tile_every)) if small else set())) \
         if tiles else []
-    # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
-    # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
     if config.runtime == "litert":
         detections = Detections.from_lists(_litert_pass(frames, fps, config, masks, tile_frames, tiles))
         detections.masks = masks
         return detections
+    # the tile search (IMAGE mode, its own model) runs in a second thread beside the VIDEO-mode
+    # pass when there is a spare core; mediapipe releases the GIL. Results do not depend on it.
     pool = ThreadPoolExecutor(1) if tile_frames and worker_threads() > 1 else None
     try:
         search = _tile_detections if config.tile_search == "detector" else _tile_candidates
@@ -688,17 +682,9 @@ def _tiles_with_new_people(circles: dict, per_frame: list) -> dict:
     """Frame -> indices of the tiles whose detector found someone nobody else found: a found person
     whose hip centre lies within a third of a circle's radius of its centre (the detector's circle
     is centred on the hips) is the same person."""
-    L, R = _HIPS
     out = {}
     for t, found in circles.items():
-        hips = []
-        for xy, c, _ in per_frame[t]:
-            if min(c[L], c[R]) >= 0.3:
-                hips.append((xy[L] + xy[R]) / 2)
-            else:  # hips unsure: the box centre
-                box = keypoint_boxes(xy, c)
-                if np.isfinite(box).all():
-                    hips.append(((box[0] + box[2]) / 2, (box[1] + box[3]) / 2))
+        hips = [_hip_centre(xy, c) for xy, c, _ in per_frame[t]]
         new = {i for i, cx, cy, r in found if all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in hips)}
         if new:
             out[t] = new
