@@ -9,7 +9,7 @@ vertex reprojection error at the 256-px scale, and the label-quality figures aft
 Real clip: people found per frame, share of frames with each person fitted, fit residual,
 overlay video. Speed: detection frames/s and fitting person-frames/s at 640x360, medians.
 
-    .venv/bin/python bench/mesh_recovery.py [--part synthetic real speed] [--fps 30 10] [--scenes ...]
+    .venv/bin/python bench/mesh_recovery.py [--part synthetic real speed referee calls] [--fps 30 10] [--scenes ...]
         [--frames 60] [--json out.json] [--out outputs/bench_mesh]
 """
 
@@ -197,13 +197,51 @@ def speed(body, repeats: int):
     return out
 
 
+def calls(repeats_frames: int = 30) -> dict:
+    """Milliseconds per model call (medians over the first frames of the Sports2D clip at 640x360,
+    warm): mediapipe's PoseLandmarker graph (VIDEO and IMAGE mode on the frame, IMAGE on a 384 px
+    crop) and the LiteRT runtime's detector and landmark model (anthrotap.mesh.blazepose)."""
+    import cv2
+
+    from anthrotap.mesh import detect as D
+    from anthrotap.mesh.blazepose import BlazePose
+    from anthrotap.video import read_frames
+
+    frames, fps = read_frames(ROOT / "data" / "samples" / "sports2d_demo.mp4",
+                              DecodeConfig(max_side=640, max_frames=repeats_frames))
+    config = D.DetectionConfig(runtime="mediapipe")
+    D._import_mediapipe()
+    out = {}
+
+    def ms(name, fn, items):
+        times = []
+        for i, item in enumerate(items):
+            t0 = time.perf_counter()
+            fn(i, item)
+            times.append(time.perf_counter() - t0)
+        out[name] = round(1000 * float(np.median(times)), 1)
+
+    with D._landmarker(config, video_mode=True, num_poses=config.num_poses, masks=True) as lm:
+        ms("mediapipe VIDEO, frame", lambda i, f: lm.detect_for_video(D._mp_image(f), int(i * 1000 / fps)), frames)
+    with D._landmarker(config, video_mode=False, num_poses=config.num_poses, masks=True) as lm:
+        ms("mediapipe IMAGE, frame", lambda i, f: lm.detect(D._mp_image(f)), frames)
+    crops = [cv2.resize(np.ascontiguousarray(f[:, 140:500]), (384, 384)) for f in frames]
+    with D._landmarker(config, video_mode=False, num_poses=1, masks=True) as lm:
+        ms("mediapipe IMAGE, 384 px crop", lambda i, c: lm.detect(D._mp_image(c)), crops)
+    bp = BlazePose(threads=2)
+    ms("LiteRT detector, frame", lambda i, f: bp.detect(f), frames)
+    rois = [(f, found[0][0]) for f in frames if (found := bp.detect(f))]
+    ms("LiteRT landmark model with mask, one ROI", lambda i, fr: bp.landmarks(fr[0], fr[1], True), rois)
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--fps", type=float, nargs="+", default=[30.0, 10.0])
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     parser.add_argument("--part", nargs="+", default=["synthetic", "real", "speed"],
-                        choices=["synthetic", "real", "speed", "referee"])
+                        choices=["synthetic", "real", "speed", "referee", "calls"])
     parser.add_argument("--json", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_mesh")
     parser.add_argument("--repeats", type=int, default=3)
@@ -233,6 +271,10 @@ def main():
     if "real" in args.part:
         report["real"] = real_clip(args.out)
         print("Sports2D demo clip (640x360):", json.dumps(report["real"], indent=1))
+    if "calls" in args.part:
+        report["calls"] = calls()
+        print("ms per call (medians, 30 Sports2D frames at 640x360, warm; LiteRT with 2 threads):",
+              json.dumps(report["calls"], indent=1))
     if "speed" in args.part:
         report["speed"] = speed(body, args.repeats)
         print(f"speed (medians of {args.repeats}, warm process, Sports2D clip 120 frames at 640x360):",
