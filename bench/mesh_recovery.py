@@ -38,7 +38,8 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENES = {"1p": dict(n_people=1, seed=2), "2p crossing": dict(n_people=2, seed=7, depth_range_m=(4.0, 6.0)),
           "2p + occluder": dict(n_people=2, seed=8, n_occluders=1),
           "2p leave+return": dict(n_people=2, seed=9, leave_and_return=True, depth_range_m=(4.0, 6.0)),
-          "crowd 6 small": dict(n_people=6, seed=5, depth_range_m=(9.0, 16.0))}
+          "crowd 6 small": dict(n_people=6, seed=5, depth_range_m=(9.0, 16.0)),
+          "crowd 6 line-up": dict(n_people=6, seed=5, depth_range_m=(9.0, 16.0), start_spread=0.9)}
 
 
 def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig):
@@ -50,7 +51,9 @@ def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig
     meshes = recover_meshes(video, fps, config, scene.intrinsics, body)
     t_mesh = time.perf_counter() - t0
     km = KeypointModel(body)
-    ident = identity_figures(meshes.vertices, meshes.tracked, scene, km.from_vertices)
+    truth = ground_truth_tracks(scene, ids)
+    shown = truth.visible.reshape(scene.vertices.shape[0], len(ids), -1).mean(1)  # (P, T) share of vertices shown
+    ident = identity_figures(meshes.vertices, meshes.tracked, scene, km.from_vertices, visible_share=shown)
     verts, tracked, matches = align_people(meshes.vertices, meshes.tracked, scene)
     scale = 256.0 / max(scene.config.width, scene.config.height)
     v_err = []
@@ -60,7 +63,6 @@ def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig
         pg, _ = project(scene.vertices[c, ok], scene.intrinsics)
         v_err.append(np.linalg.norm(pv - pg, axis=-1).ravel() * scale)
     flows = compute_flows(video)
-    truth = ground_truth_tracks(scene, ids)
     size = (scene.config.height, scene.config.width)
     fitted = label_quality(annotate_meshes(verts, tracked, scene.faces, scene.intrinsics, ids, flows=flows), truth, size)
     oracle = oracle_meshes(scene, body, OracleConfig(seed=1))
@@ -97,12 +99,13 @@ def referee_agreement(body, ids, frames: int = 20) -> dict:
 
 
 def print_synthetic(rows) -> None:
-    print(f"| scene | fps | tracks/people | meshed | ID sw | tracks per person | mirrored | v@256 med | pf/s | "
+    print(f"| scene | fps | tracks/people | meshed (not mostly hidden) | ID sw | tracks per person | mirrored | v@256 med | pf/s | "
           f"d_avg | err% | pts/pf | oracle d_avg | oracle err% | oracle pts/pf |")
     print("|" + "---|" * 15)
     for r in rows:
         f, o = r["fit"], r["oracle"]
-        print(f"| {r['scene']} | {r['fps']:g} | {r['tracks_found']}/{r['people']} | {r['meshed_share']:.2f} | "
+        print(f"| {r['scene']} | {r['fps']:g} | {r['tracks_found']}/{r['people']} | {r['meshed_share']:.2f} "
+              f"({r['meshed_share_shown']:.2f}) | "
               f"{r['identity_switches']} | {r['tracks_per_person']} | {100 * r['mirrored_share']:.1f}% | "
               f"{r['vertex_error_256_median']:.2f} | {r['person_frames_per_s']:.1f} | {f['delta_avg_after']:.3f} | "
               f"{100 * f['erroneous_share_after']:.1f} | {f['labelled_points_per_person_frame']:.1f} | "

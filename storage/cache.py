@@ -170,32 +170,39 @@ def _chunks(shape: tuple, dtype: np.dtype, target_bytes: int = 4 << 20) -> tuple
 
 
 class ChunkReader:
-    """Read-only view of a stored array that reads whole chunks along axis 0 and keeps the last
-    two: sequential ``reader[t]`` decompresses each chunk once (also with two threads reading at
-    different places); memory is two chunks. Safe to share between threads.
+    """Read-only view of a stored array that reads blocks of ``read_ahead`` whole chunks along
+    axis 0 and keeps the last two blocks: sequential ``reader[t]`` decompresses each chunk once
+    (also with two threads reading at different places), and one read of several chunks costs
+    Zarr's per-call overhead once and decompresses them in parallel (4 chunks: 0.35 -> 0.25 s for
+    230 frames at 640x360, docs/performance.md); memory is two blocks. Safe to share between threads.
 
     Supports ``shape``, ``dtype``, ``ndim``, ``len``, ``reader[t]`` (int), ``reader[t0:t1]``
     and, for anything else (or ``np.asarray``), the whole array.
     """
 
-    def __init__(self, array: zarr.Array):
+    def __init__(self, array: zarr.Array, read_ahead: int = 4):
         self._array = array
         self.shape = tuple(array.shape)
         self.dtype = np.dtype(array.dtype)
         self.ndim = len(self.shape)
-        self._rows = int(array.chunks[0]) if self.ndim else 1
+        self._chunk_rows = int(array.chunks[0]) if self.ndim else 1
+        self._rows = self._chunk_rows * max(1, int(read_ahead))
         self._recent: tuple = ()  # ((start, block), ...) newest first, replaced whole (thread-safe)
 
     def __len__(self) -> int:
         return self.shape[0]
 
     def _chunk(self, t: int) -> np.ndarray:
-        start = (t // self._rows) * self._rows
         recent = self._recent
         for s, block in recent:
-            if s == start:
-                return block[t - start]
-        block = self._array[start:start + self._rows]
+            if s <= t < s + len(block):
+                return block[t - s]
+        start = (t // self._rows) * self._rows
+        try:
+            block = self._array[start:start + self._rows]
+        except Exception:  # a chunk of the block is unreadable: the chunk holding t alone (which may read)
+            start = (t // self._chunk_rows) * self._chunk_rows
+            block = self._array[start:start + self._chunk_rows]
         self._recent = ((start, block),) + recent[:1]
         return block[t - start]
 

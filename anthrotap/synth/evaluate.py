@@ -132,7 +132,7 @@ _MIRROR_PAIRS = (("left_shoulder", "right_shoulder"), ("left_elbow", "right_elbo
 
 
 def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min_in_view: float = 0.5,
-                     stride: int = 50) -> dict:
+                     stride: int = 50, visible_share=None, min_shown: float = 0.25) -> dict:
     """Identity, recall and mirroring of recovered people against the scene, frame by frame.
 
     Each frame, tracked recovered people are matched to scene people (Hungarian on the mean 2D
@@ -145,6 +145,8 @@ def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min
     scene : the scene (Pg people)
     keypoints_of : callable (B, V, 3) vertices -> (B, K, 3) keypoints named as
         :data:`anthrotap.mesh.landmarks.FIT_NAMES` (the body model's regressor)
+    visible_share : optional (Pg, T) share of each scene person's sampled vertices the renderer
+        shows (a person alone in view shows about half: the rest faces away)
 
     Returns
     -------
@@ -152,7 +154,9 @@ def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min
     in the image), ``meshed_share`` (those with a matched mesh), ``identity_switches`` (a recovered
     track's matched scene person changes: the track jumps to someone else), ``track_changes`` (a
     scene person's matched track changes: fragmentation and switches), ``tracks_per_person``
-    (distinct tracks matched to each scene person in at least 3 frames), ``mirrored_share``
+    (distinct tracks matched to each scene person in at least 3 frames), with ``visible_share``
+    also ``person_frames_shown`` and ``meshed_share_shown`` (the same over in-view person-frames
+    showing at least ``min_shown`` of their vertices, i.e. not mostly hidden behind others), ``mirrored_share``
     (matched person-frames whose keypoints lie closer to the truth mirrored left-right than to the
     truth: limbs on the wrong side), ``false_tracks`` (recovered tracks never matched).
     """
@@ -201,7 +205,12 @@ def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min
         seq = np.array([int(np.flatnonzero(match[:, t] == p)[0]) for t in range(T) if (match[:, t] == p).any()])
         switches += int((seq[1:] != seq[:-1]).sum()) if len(seq) else 0
     n_view = int(in_view.sum())
-    return {"person_frames_in_view": n_view,
+    shown = {}
+    if visible_share is not None:
+        mask = in_view & (np.asarray(visible_share) >= min_shown)
+        shown = {"person_frames_shown": int(mask.sum()),
+                 "meshed_share_shown": float((match >= 0)[mask].mean()) if mask.any() else float("nan")}
+    return {"person_frames_in_view": n_view, **shown,
             "meshed_share": float(((match >= 0) & in_view).sum() / n_view) if n_view else float("nan"),
             "identity_switches": switches, "track_changes": fragments, "tracks_per_person": per_person,
             "mirrored_share": float(np.mean(mirrored)) if mirrored else float("nan"),

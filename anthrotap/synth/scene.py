@@ -44,6 +44,9 @@ class SceneConfig(BaseModel):
     depth_range_m: tuple[float, float] = Field((3.5, 6.5), description="people's distance from the camera")
     motion_speed: float = Field(1.0, gt=0, description="scales the body-motion frequencies")
     leave_and_return: bool = Field(False, description="the first person walks out of view and comes back")
+    start_spread: float = Field(0.3, gt=0, le=1.0, description="people start within this share of the half width "
+                                "visible at their depth from the image centre (0.3: bunched, crossing mid-clip; "
+                                "0.9: a line-up across the frame, like a dance group)")
     seed: int = 0
 
 
@@ -167,7 +170,7 @@ def generate_scene(config: SceneConfig, body: BodyModel) -> SyntheticScene:
         half = 0.55 * depths[p] * tan  # half the visible width at this depth
         direction = 1.0 if p % 2 == 0 else -1.0  # alternate directions: paths cross mid-clip
         speed = direction * rng.uniform(*WALK_SPEED_M_S)
-        x = np.clip(rng.uniform(-0.3, 0.3) * half + speed * (sec - duration / 2), -half, half)
+        x = np.clip(rng.uniform(-config.start_spread, config.start_spread) * half + speed * (sec - duration / 2), -half, half)
         if config.leave_and_return and p == 0:  # out past the left edge and back, once per clip
             x = half * (0.3 - 2.6 * np.sin(np.pi * sec / duration) ** 2)
         z = depths[p] + wave(0.3, (0.1, 0.3))

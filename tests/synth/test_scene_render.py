@@ -128,3 +128,22 @@ def test_identity_figures_count_switches_fragments_and_recall(body):
     half[1, ::2] = False
     f = identity_figures(np.where(half[..., None, None], V, np.nan), half, scene, km.from_vertices)
     assert f["meshed_share"] == 0.75
+    # the same recovery counted only where a person shows enough of themselves: person 1 "hidden"
+    # in its odd frames (the ones it is missing in) leaves every person-frame shown meshed
+    shown = np.full((2, T), 0.5)
+    shown[1, ::2] = 0.1
+    f = identity_figures(np.where(half[..., None, None], V, np.nan), half, scene, km.from_vertices, visible_share=shown)
+    assert f["person_frames_shown"] == 2 * T - T // 2 and f["meshed_share_shown"] == 1.0 and f["meshed_share"] == 0.75
+    assert "meshed_share_shown" not in truth
+
+
+def test_start_spread_lines_people_up(body):
+    """start_spread: people start spread across the frame (a dance line-up) instead of bunched
+    near the centre; the default keeps the scenes as they were."""
+    bunched = generate_scene(SceneConfig(n_people=6, n_frames=2, seed=5, depth_range_m=(9.0, 16.0)), body)
+    again = generate_scene(SceneConfig(n_people=6, n_frames=2, seed=5, depth_range_m=(9.0, 16.0), start_spread=0.3), body)
+    spread = generate_scene(SceneConfig(n_people=6, n_frames=2, seed=5, depth_range_m=(9.0, 16.0), start_spread=0.9), body)
+    np.testing.assert_array_equal(bunched.vertices, again.vertices)
+    # horizontal image position of each person's root in the first frame
+    u = lambda s: s.intrinsics.fx * s.transl[:, 0, 0] / s.transl[:, 0, 2] + s.intrinsics.cx
+    assert np.ptp(u(spread)) > 1.8 * np.ptp(u(bunched))
