@@ -173,8 +173,8 @@ class ChunkReader:
     """Read-only view of a stored array that reads blocks of ``read_ahead`` whole chunks along
     axis 0 and keeps the last two blocks: sequential ``reader[t]`` decompresses each chunk once
     (also with two threads reading at different places), and one read of several chunks costs
-    Zarr's per-call overhead once and decompresses them in parallel (4 chunks: 0.35 -> 0.25 s for
-    230 frames at 640x360, docs/performance.md); memory is two blocks. Safe to share between threads.
+    Zarr's per-call overhead once and decompresses them in parallel (docs/performance.md,
+    "Filter-only re-run"); memory is two blocks. Safe to share between threads.
 
     Supports ``shape``, ``dtype``, ``ndim``, ``len``, ``reader[t]`` (int), ``reader[t0:t1]``
     and, for anything else (or ``np.asarray``), the whole array.

@@ -1,0 +1,79 @@
+"""Detection-level recall on a rendered scene, split by how much of each person shows.
+
+Runs the detection step alone (``detect_people``, default settings) on a synthetic scene of
+``bench/mesh_recovery.py`` and matches each detection to a scene person by the centre of its
+landmark box (within a third of the person's projected height). Person-frames in view (at least half
+the sampled vertices inside the image) are binned by the share of their sampled vertices the
+renderer shows (the 300 vertices per person bench/mesh_recovery.py tracks; depth and face-id buffers, :func:`anthrotap.synth.referee.rendered_truth`; a
+person alone shows about half, the rest faces away). Tells detection misses from occlusion.
+
+    .venv/bin/python bench/detection_recall.py [--scene "crowd 6 line-up"] [--fps 30] [--frames 60]
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from anthrotap.body import load_body_model  # noqa: E402
+from anthrotap.mesh.boxes import keypoint_boxes  # noqa: E402
+from anthrotap.mesh.detect import DetectionConfig, detect_people  # noqa: E402
+from anthrotap.pipeline import TrackConfig, sample_track_vertices  # noqa: E402
+from anthrotap.synth import SceneConfig, generate_scene, render_scene  # noqa: E402
+from anthrotap.synth.referee import pinhole, rendered_truth  # noqa: E402
+from bench.mesh_recovery import SCENES  # noqa: E402
+
+BINS = ((0.0, 0.15), (0.15, 0.3), (0.3, 0.4), (0.4, 1.01))
+
+
+def detection_recall(scene_name: str, fps: float, frames: int) -> dict:
+    body = load_body_model()
+    scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **SCENES[scene_name]), body)
+    video = render_scene(scene, body.rest_vertices, style="person")
+    P, T, V = scene.vertices.shape[:3]
+    ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))  # as bench/mesh_recovery.py
+    truth = rendered_truth(scene, ids)
+    shown = truth.visible.reshape(P, len(ids), T).mean(1)  # (P, T)
+    in_view = truth.in_view.reshape(P, len(ids), T).mean(1) >= 0.5
+    K = scene.intrinsics
+    t0 = time.perf_counter()
+    det = detect_people(video, fps, DetectionConfig())
+    seconds = time.perf_counter() - t0
+    found = np.zeros((P, T), bool)
+    for t in range(T):
+        pts = pinhole(scene.vertices[:, t, ids], K.fx, K.fy, K.cx, K.cy)  # (P, Q, 2)
+        centre = (pts.min(1) + pts.max(1)) / 2
+        height = np.ptp(pts[..., 1], axis=1)
+        for j in range(int(det.count[t])):
+            box = keypoint_boxes(det.keypoints[t, j], det.confidence[t, j])
+            if not np.isfinite(box).all():
+                continue
+            d = np.hypot(centre[:, 0] - (box[0] + box[2]) / 2, centre[:, 1] - (box[1] + box[3]) / 2)
+            g = int(np.argmin(d))
+            if d[g] < height[g] / 3:
+                found[g, t] = True
+    out = {"scene": scene_name, "fps": fps, "frames": T, "people": P, "detection_s": round(seconds, 2),
+           "person_frames_in_view": int(in_view.sum()), "recall_in_view": float(found[in_view].mean())}
+    for lo, hi in BINS:
+        m = in_view & (shown >= lo) & (shown < hi)
+        out[f"shown {lo:g}-{min(hi, 1):g}"] = {"person_frames": int(m.sum()),
+                                               "recall": float(found[m].mean()) if m.any() else None}
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scene", default="crowd 6 line-up", choices=list(SCENES))
+    parser.add_argument("--fps", type=float, default=30.0)
+    parser.add_argument("--frames", type=int, default=60)
+    args = parser.parse_args()
+    print(json.dumps(detection_recall(args.scene, args.fps, args.frames), indent=1))
+
+
+if __name__ == "__main__":
+    main()
