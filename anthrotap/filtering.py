@@ -28,7 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from ._checks import as_array, as_array_like
 from .sampling import bilinear_sample
 
-__all__ = ["FilterParams", "FilterResult", "filter_tracks", "training_visibility"]
+__all__ = ["FilterParams", "FilterResult", "TrackFlow", "filter_tracks", "sample_track_flows", "filter_track_flows",
+           "training_visibility"]
 
 
 class FilterParams(BaseModel):
@@ -59,6 +60,85 @@ class FilterResult(NamedTuple):
     exists: np.ndarray  #: (N, T-1) bool, tracked at t and t+1
 
 
+class TrackFlow(NamedTuple):
+    """What the filter reads of the dense flows: the flows sampled along the tracks (N tracks, T
+    frames). It does not depend on the filter's settings, so it is computed once per tracks and
+    flows (the pipeline caches it) and a filter re-run reads these instead of the dense flows."""
+
+    forward: np.ndarray  #: (N, T-1, 2) float32 xi = F_{t->t+1}(x_t); 0 where the transition does not exist
+    backward: np.ndarray  #: (N, T-1, 2) float32 zeta = F_{t+1->t}(x_t + xi); 0 where it does not exist
+    inside: np.ndarray  #: (N, T-1) bool, both samples inside the image (False where it does not exist)
+
+
+def _existing(tracks, tracked, dims: dict) -> tuple[np.ndarray, np.ndarray]:
+    X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float64)
+    tracked = as_array(tracked, "tracked", "N,T", dims).astype(bool) & np.isfinite(X).all(axis=-1)
+    return X, tracked[:, :-1] & tracked[:, 1:]
+
+
+def sample_track_flows(tracks, tracked, flow_fwd, flow_bwd) -> TrackFlow:
+    """Sample the forward flow at each track point and the backward flow at the point it warps to.
+
+    Parameters
+    ----------
+    tracks : (N, T, 2) float pixel xy (values where ``tracked`` is False are ignored)
+    tracked : (N, T) bool
+    flow_fwd, flow_bwd : (T-1, H, W, 2) float, F_{t->t+1} and F_{t+1->t}; any array-like indexed
+        ``flow[t]`` (read one frame pair at a time: a cache array is never loaded whole)
+
+    Returns
+    -------
+    TrackFlow
+    """
+    dims: dict = {}
+    X, exists = _existing(tracks, tracked, dims)
+    N, T = dims["N"], dims["T"]
+    dims["S"] = T - 1
+    fwd = as_array_like(flow_fwd, "flow_fwd", "S,H,W,2", dims, dtype_kind="f")
+    bwd = as_array_like(flow_bwd, "flow_bwd", "S,H,W,2", dims, dtype_kind="f")
+    S = max(T - 1, 0)
+    xi_all = np.zeros((N, S, 2), np.float32)
+    zeta_all = np.zeros((N, S, 2), np.float32)
+    inside = np.zeros((N, S), bool)
+    for t in range(S):  # one frame pair at a time: bounded memory, vectorised over tracks
+        rows = np.flatnonzero(exists[:, t])
+        if rows.size == 0:
+            continue
+        x_t = X[rows, t]
+        xi, inside_fwd = bilinear_sample(fwd[t], x_t)
+        zeta, inside_bwd = bilinear_sample(bwd[t], x_t + xi)
+        xi_all[rows, t], zeta_all[rows, t] = xi, zeta
+        inside[rows, t] = inside_fwd & inside_bwd
+    return TrackFlow(xi_all, zeta_all, inside)
+
+
+def filter_track_flows(tracks, tracked, visible, samples: TrackFlow, params: FilterParams | None = None) -> FilterResult:
+    """:func:`filter_tracks` on flows already sampled along the tracks (:func:`sample_track_flows`
+    of the same ``tracks`` and ``tracked``); the same result."""
+    params = params or FilterParams()
+    dims: dict = {}
+    X, exists = _existing(tracks, tracked, dims)
+    visible = as_array(visible, "visible", "N,T", dims).astype(bool)
+    dims["S"] = dims["T"] - 1
+    xi = as_array(samples.forward, "samples.forward", "N,S,2", dims)
+    zeta = as_array(samples.backward, "samples.backward", "N,S,2", dims)
+    inside = as_array(samples.inside, "samples.inside", "N,S", dims).astype(bool)
+    with np.errstate(invalid="ignore"):  # NaN positions where a transition does not exist
+        consistent = np.linalg.norm(xi + zeta, axis=-1) < params.delta_cons
+        reliable = exists & inside & consistent
+        d_hmr = X[:, 1:] - X[:, :-1]
+        length = np.minimum(np.linalg.norm(d_hmr, axis=-1), np.linalg.norm(xi, axis=-1)) + params.eps_norm
+        erroneous = exists & (np.linalg.norm((d_hmr - xi) / length[..., None], axis=-1) > params.tau_dist)
+
+    counted = exists & visible[:, :-1] & reliable
+    checked = counted.sum(axis=1)
+    ratio = (erroneous & counted).sum(axis=1) / (checked + params.eps_ratio)
+    keep = (ratio <= params.tau_ratio) & (checked >= params.min_checked)
+    dropped = erroneous & reliable if params.invalid_needs_reliable else erroneous
+    valid = exists & keep[:, None] & ~dropped
+    return FilterResult(reliable, erroneous, ratio, keep, valid, exists)
+
+
 def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterParams | None = None) -> FilterResult:
     """Flag erroneous transitions and reject unreliable tracks with optical flow.
 
@@ -80,40 +160,11 @@ def filter_tracks(tracks, tracked, visible, flow_fwd, flow_bwd, params: FilterPa
     -------
     FilterResult
     """
-    params = params or FilterParams()
-    dims: dict = {}
-    X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float64)
-    tracked = as_array(tracked, "tracked", "N,T", dims).astype(bool)
-    visible = as_array(visible, "visible", "N,T", dims).astype(bool)
-    N, T = dims["N"], dims["T"]
-    dims["S"] = T - 1
-    fwd = as_array_like(flow_fwd, "flow_fwd", "S,H,W,2", dims, dtype_kind="f")  # read one pair at a time
-    bwd = as_array_like(flow_bwd, "flow_bwd", "S,H,W,2", dims, dtype_kind="f")
-
-    tracked = tracked & np.isfinite(X).all(axis=-1)
-    exists = tracked[:, :-1] & tracked[:, 1:]
-    reliable = np.zeros((N, max(T - 1, 0)), bool)
-    erroneous = np.zeros((N, max(T - 1, 0)), bool)
-    for t in range(T - 1):  # one frame pair at a time: bounded memory, vectorised over tracks
-        rows = np.flatnonzero(exists[:, t])
-        if rows.size == 0:
-            continue
-        x_t = X[rows, t]
-        xi, inside_fwd = bilinear_sample(fwd[t], x_t)
-        zeta, inside_bwd = bilinear_sample(bwd[t], x_t + xi)
-        consistent = np.linalg.norm(xi + zeta, axis=1) < params.delta_cons
-        reliable[rows, t] = inside_fwd & inside_bwd & consistent
-        d_hmr = X[rows, t + 1] - x_t
-        length = np.minimum(np.linalg.norm(d_hmr, axis=1), np.linalg.norm(xi, axis=1)) + params.eps_norm
-        erroneous[rows, t] = np.linalg.norm((d_hmr - xi) / length[:, None], axis=1) > params.tau_dist
-
-    counted = exists & visible[:, :-1] & reliable
-    checked = counted.sum(axis=1)
-    ratio = (erroneous & counted).sum(axis=1) / (checked + params.eps_ratio)
-    keep = (ratio <= params.tau_ratio) & (checked >= params.min_checked)
-    dropped = erroneous & reliable if params.invalid_needs_reliable else erroneous
-    valid = exists & keep[:, None] & ~dropped
-    return FilterResult(reliable, erroneous, ratio, keep, valid, exists)
+    dims: dict = {}  # shape errors name the argument before any flow is read
+    as_array(tracks, "tracks", "N,T,2", dims)
+    as_array(tracked, "tracked", "N,T", dims)
+    as_array(visible, "visible", "N,T", dims)
+    return filter_track_flows(tracks, tracked, visible, sample_track_flows(tracks, tracked, flow_fwd, flow_bwd), params)
 
 
 def training_visibility(result: FilterResult, tracked, visible) -> np.ndarray:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from anthrotap.export import (export_video_labels, output_stem, select_trainable_tracks, write_mesh_overlay_video)
-from anthrotap.filtering import filter_tracks, training_visibility
+from anthrotap.filtering import TrackFlow, filter_track_flows, sample_track_flows, training_visibility
 from anthrotap.flow import FLOW_STORAGE_STEP, iter_flows
 from anthrotap.mesh import mesh_arrays, meshes_from_arrays, recover_meshes
 from anthrotap.metrics import trajectory_complexity_per_track, trajectory_diversity
@@ -27,7 +27,7 @@ from storage.keys import file_digest
 
 from .runner import open_input
 
-__all__ = ["decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export",
+__all__ = ["decode", "mesh_recovery", "projection", "visibility", "flow", "flow_samples", "filtering", "metrics", "export",
            "OUTPUT_FILE_KEYS"]
 
 #: Keys of an export's ``outputs`` that name files (each is checked against its checksum on a hit).
@@ -92,11 +92,18 @@ def flow(cache, out, refs, config) -> None:
     out.attrs["step_px"] = FLOW_STORAGE_STEP
 
 
+def flow_samples(cache, refs, config):
+    p, f = (open_input(cache, refs[s]) for s in ("projection", "flow"))
+    samples = sample_track_flows(p.array("tracks"), p.array("tracked"), f.lazy("forward"),  # float16, pair by pair
+                                 f.lazy("backward"))
+    return {"forward": samples.forward, "backward": samples.backward, "inside": samples.inside}, {}
+
+
 def filtering(cache, refs, config):
-    p, v, f = (open_input(cache, refs[s]) for s in ("projection", "visibility", "flow"))
+    p, v, s = (open_input(cache, refs[x]) for x in ("projection", "visibility", "flow_samples"))
     vis = v.array("visible")
-    result = filter_tracks(p.array("tracks"), p.array("tracked"), vis, f.lazy("forward"),  # float16, pair by pair
-                           f.lazy("backward"), config.filtering)
+    samples = TrackFlow(s.array("forward"), s.array("backward"), s.array("inside"))
+    result = filter_track_flows(p.array("tracks"), p.array("tracked"), vis, samples, config.filtering)
     label = training_visibility(result, p.array("tracked"), vis)
     return {"reliable": result.reliable, "erroneous": result.erroneous, "ratio": result.ratio,
             "keep": result.keep, "valid_transition": result.valid_transition, "label_visible": label}, {}

@@ -42,7 +42,9 @@ STAGE_INPUTS = {
     "projection": ("mesh_recovery",),
     "visibility": ("mesh_recovery", "projection"),
     "flow": ("decode",),
-    "filtering": ("projection", "visibility", "flow"),
+    # the flows sampled along the tracks: what filtering reads, so a filter re-run skips the dense flows
+    "flow_samples": ("projection", "flow"),
+    "filtering": ("projection", "visibility", "flow_samples"),
     "metrics": ("decode", "mesh_recovery", "projection", "filtering"),
     "export": ("decode", "mesh_recovery", "projection", "filtering", "metrics"),
 }
@@ -54,6 +56,7 @@ STAGE_SETTINGS = {
     "projection": ("tracks",),
     "visibility": ("visibility",),
     "flow": ("flow",),
+    "flow_samples": (),
     "filtering": ("filtering",),
     "metrics": ("export.min_visible_frames", "export.min_training_frames"),
     "export": ("export",),

@@ -1,6 +1,7 @@
 """One Prefect task per stage: decode, mesh recovery, projection, visibility, flow, filtering,
 metrics, export. Each is a thin wrapper: key (:mod:`tasks.plan`) -> cache hit, or the stage's
-function in :mod:`tasks.compute` -> commit."""
+function in :mod:`tasks.compute` -> commit. The filtering task holds two entries: the flows
+sampled along the tracks (``flow_samples``), then the filter's result."""
 
 from pathlib import Path
 
@@ -61,8 +62,12 @@ def optical_flow(cache_root: str, decoded: StageRef, config: AnnotateConfig, for
 @task(name="filtering", **_TASK)
 def filtering(cache_root: str, projected: StageRef, visible: StageRef, flows: StageRef, config: AnnotateConfig,
               force: bool = False) -> StageRef:
-    return _run(cache_root, "filtering", config, {"projection": projected, "visibility": visible, "flow": flows},
-                force)
+    # first the flows sampled along the tracks (their own entry, independent of the filter's
+    # settings): a re-run with other settings reads them instead of the two dense flows
+    samples = _run(cache_root, "flow_samples", config, {"projection": projected, "flow": flows}, force)
+    ref = _run(cache_root, "filtering", config, {"projection": projected, "visibility": visible,
+                                                 "flow_samples": samples}, force)
+    return ref.model_copy(update={"seconds": ref.seconds + samples.seconds})
 
 
 @task(name="metrics", **_TASK)

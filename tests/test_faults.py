@@ -20,7 +20,8 @@ from storage.cache import FAILPOINT_ENV
 
 pytestmark = pytest.mark.slow
 
-STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export")
+# the cache entries of one video: the eight stages and the flows sampled along the tracks (inside filtering)
+STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "flow_samples", "filtering", "metrics", "export")
 
 
 def _params(clip, tmp_path, cache_root=None):
@@ -75,7 +76,8 @@ def test_run_killed_while_writing_each_stage_resumes(server, clip, tmp_path, sta
     assert any(p.name.startswith(f"{stage}-") for p in cache.staging_dir.iterdir())  # its half-done write
     resumed = annotate(params)
     hits = resumed["videos"][0]["cache_hit"]
-    assert {s for s, hit in hits.items() if hit} == set(before)  # only the unfinished stages ran
+    # only the unfinished stages ran (the summary reports the eight stages; flow_samples is inside filtering)
+    assert {s for s, hit in hits.items() if hit} == set(before) - {"flow_samples"}
     after = _committed(cache)
     assert set(after) == set(STAGES) and all(after[s]["key"] == before[s]["key"] for s in before)
     assert not any(cache.staging_dir.iterdir())  # the killed writer's staging was removed
@@ -136,7 +138,7 @@ def test_a_full_cache_disk_fails_clearly_keeps_earlier_entries_and_resumes(serve
     subprocess.run(["mount", "-o", "remount,size=64m", str(small_fs)], check=True)  # space freed
     resumed = annotate(params)
     hits = resumed["videos"][0]["cache_hit"]
-    assert {s for s, hit in hits.items() if hit} == set(before)
+    assert {s for s, hit in hits.items() if hit} == set(before) - {"flow_samples"}
     assert set(_committed(cache)) == set(STAGES)
     _labels_are_sound(params)
 

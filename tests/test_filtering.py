@@ -186,3 +186,29 @@ def test_invalid_needs_reliable_keeps_transitions_the_flow_cannot_judge():
     label = training_visibility(lenient, np.ones((1, T), bool), np.ones((1, T), bool))
     assert label.all()
     assert not training_visibility(paper, np.ones((1, T), bool), np.ones((1, T), bool))[0, 4:6].any()
+
+
+def test_flows_sampled_along_tracks_by_hand_and_filtered_from_them():
+    """What the pipeline caches (the flows at the track points) and the filter run on it alone."""
+    from anthrotap.filtering import TrackFlow, filter_track_flows, sample_track_flows
+
+    T = 4
+    fwd, bwd = uniform_flows(T, (2.0, 1.0))
+    bwd = bwd.copy()
+    bwd[:, :, 20:] = (-2.0, 3.0)  # right part of the image: inconsistent backward flow
+    tracks = np.stack([moving_track(T, (5.0, 5.0)), moving_track(T, (25.0, 5.0)), moving_track(T, (29.5, 5.0))])
+    tracked = np.ones((3, T), bool)
+    tracked[0, 2] = False  # transitions 1 and 2 of track 0 do not exist
+    s = sample_track_flows(tracks, tracked, fwd, bwd)
+    assert s.forward.shape == (3, T - 1, 2) and s.forward.dtype == np.float32
+    np.testing.assert_array_equal(s.forward[0], [[2.0, 1.0], [0.0, 0.0], [0.0, 0.0]])  # none: zeros
+    np.testing.assert_array_equal(s.backward[1], [[-2.0, 3.0]] * 3)  # sampled at x + xi, in the right part
+    assert s.inside[0].tolist() == [True, False, False]
+    assert s.inside[1].tolist() == [True, True, False]  # x + xi = 31 > W - 1 at the last transition
+    assert not s.inside[2].any()  # x + xi leaves the image at once (31.5)
+    r = filter_track_flows(tracks, tracked, np.ones((3, T), bool), s, FilterParams())
+    assert r.reliable.tolist() == [[True, False, False], [False] * 3, [False] * 3]
+    assert not r.erroneous.any()  # every track moves with the forward flow
+    assert r.keep.tolist() == [True, False, False]  # tracks 1 and 2: nothing confirmed them (min_checked)
+    with pytest.raises(Exception, match="samples.forward"):
+        filter_track_flows(tracks, tracked, np.ones((3, T), bool), TrackFlow(s.forward[:, :2], s.backward, s.inside))

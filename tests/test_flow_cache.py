@@ -68,10 +68,19 @@ def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
     assert sorted(n.split(" · ")[0] for n in names) == sorted(UPSTREAM + DOWNSTREAM), names
     assert all(n.endswith("· cache hit") for n in names), names
     assert png.stat().st_mtime_ns == drawn  # what the figure shows did not change: not drawn again
+    cache = StageCache(params.cache_root)
+    samples = [cache.entries_dir / "flow_samples" / f"{r['key']}.zarr" for r in cache.entries()
+               if r["stage"] == "flow_samples"]
+    assert len(samples) == 1
+    inode = samples[0].stat().st_ino
     retuned = annotate(params.model_copy(update={"config": params.config.model_copy(
         update={"filtering": FilterParams(tau_dist=2.5)})}))
     hits = _hits(retuned)
     assert all(hits[s] for s in UPSTREAM) and not any(hits[s] for s in DOWNSTREAM)
+    # the flows sampled along the tracks do not depend on the filter: the new filter read the
+    # entry the cold run wrote (not recomputed, not replaced) instead of the dense flows
+    assert [r["key"] for r in cache.entries() if r["stage"] == "flow_samples"] == [samples[0].name[:-5]]
+    assert samples[0].stat().st_ino == inode
     assert png.stat().st_mtime_ns != drawn  # other labels: the figure is drawn again
     cache = StageCache(params.cache_root)
     assert all(cache.verify(r["stage"], r["key"]) for r in cache.entries())
@@ -103,7 +112,7 @@ def test_tampered_entry_is_recomputed(server, clip, tmp_path):
                                params.cache_root], capture_output=True, text=True)
     assert gc.returncode == 0, gc.stderr
     left = [(r["stage"], r["key"]) for r in cache.entries()]
-    assert len(left) == 8 and ("filtering", "0" * 64) not in left
+    assert len(left) == 9 and ("filtering", "0" * 64) not in left  # 8 stages and the flows sampled along the tracks
 
 
 def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path):

@@ -20,7 +20,8 @@ from storage.cache import FAILPOINT_ENV
 
 pytestmark = pytest.mark.slow
 
-STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "filtering", "metrics", "export")
+# the cache entries of one video: the eight stages and the flows sampled along the tracks (inside filtering)
+STAGES = ("decode", "mesh_recovery", "projection", "visibility", "flow", "flow_samples", "filtering", "metrics", "export")
 
 
 def _params(video, bucket, **extra):
