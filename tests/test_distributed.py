@@ -98,7 +98,8 @@ def test_videos_fan_out_to_a_dask_cluster_and_survive_a_killed_worker(server, bu
 
         cache = open_cache(params.cache_root)
         rows = cache.entries()
-        assert len(rows) == 3 * 8 and all(r["complete"] for r in rows)  # one entry per stage and video
+        # one entry per stage and video: the eight stages and the flows sampled along the tracks
+        assert len(rows) == 3 * 9 and all(r["complete"] for r in rows)
         assert all(cache.verify(r["stage"], r["key"], full=True) for r in rows)
         again = annotate(params)
         assert sorted(v["name"] for v in again["videos"]) == names
