@@ -219,36 +219,55 @@ def _colours(n: int) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
 
 
+def _stamp(radius: int, filled: bool) -> np.ndarray:
+    """(S, 2) integer (dx, dy) offsets of a dot (``filled``) or a one-pixel ring of ``radius``."""
+    d = np.arange(-radius, radius + 1)
+    dx, dy = np.meshgrid(d, d)
+    r = np.hypot(dx, dy)
+    keep = r <= radius + 0.5 if filled else np.abs(r - radius) <= 0.5
+    return np.stack([dx[keep], dy[keep]], 1)
+
+
 def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.ndarray:
     """Draw track trails up to frame ``t``: filled dots where visible, rings where occluded.
 
-    frame : (H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool (NaN positions skipped).
-    Tracks of one colour are drawn in one OpenCV call (polylines for trails).
+    frame : (H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool (NaN positions skipped);
+    colours : (N, 3) uint8. Trails of one colour are drawn in one OpenCV call; the dots are
+    stamped into the image with array indexing (no per-point call), later tracks on top.
     """
     out = frame.copy()
+    H, W = out.shape[:2]
     radius = max(1, round(max(frame.shape[:2]) / 320))
     t0 = max(0, t - trail)
     seg_a, seg_b = tracks[:, t0:t], tracks[:, t0 + 1:t + 1]  # (N, S, 2)
     seg_ok = visible[:, t0:t] & visible[:, t0 + 1:t + 1] & np.isfinite(seg_a).all(-1) & np.isfinite(seg_b).all(-1)
+    if seg_ok.any():
+        n, s = np.nonzero(seg_ok)
+        packed = colours.astype(np.int64) @ np.array([1 << 16, 1 << 8, 1])  # one integer per colour
+        keys, group = np.unique(packed[n], return_inverse=True)
+        lines = np.stack([seg_a[n, s], seg_b[n, s]], 1).round().astype(np.int32)  # (L, 2, 2)
+        for g, key in enumerate(keys):
+            colour = (int(key >> 16), int(key >> 8 & 255), int(key & 255))
+            cv2.polylines(out, lines[group.reshape(-1) == g], False, colour, 1, cv2.LINE_AA)
     point = tracks[:, t]
-    point_ok = np.isfinite(point).all(-1)
-    keys = np.unique(colours, axis=0) if len(colours) else colours
-    for colour in keys:
-        members = np.flatnonzero((colours == colour).all(-1))
-        c = tuple(int(v) for v in colour)
-        i, s = np.nonzero(seg_ok[members])
-        if len(i):
-            lines = np.stack([seg_a[members][i, s], seg_b[members][i, s]], 1).round().astype(np.int32)
-            cv2.polylines(out, list(lines), False, c, 1, cv2.LINE_AA)
-        for n in members[point_ok[members]]:
-            p = point[n]
-            cv2.circle(out, (round(p[0]), round(p[1])), radius, c, -1 if visible[n, t] else 1, cv2.LINE_AA)
+    ok = np.isfinite(point).all(-1)
+    for filled in (False, True):  # dots over rings
+        who = np.flatnonzero(ok & (visible[:, t] == filled))
+        if not len(who):
+            continue
+        offsets = _stamp(radius, filled)
+        centre = np.round(point[who]).astype(np.int64)  # (n, 2)
+        xy = centre[:, None, :] + offsets[None]  # (n, S, 2)
+        inside = (xy[..., 0] >= 0) & (xy[..., 0] < W) & (xy[..., 1] >= 0) & (xy[..., 1] < H)
+        col = np.broadcast_to(colours[who][:, None], xy.shape[:2] + (3,))
+        out[xy[..., 1][inside], xy[..., 0][inside]] = col[inside]
     return out
 
 
 def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: int = 300, trail: int = 8,
                         seed: int = 0) -> Path:
-    """Write an mp4 (``mp4v``) with kept tracks drawn over the frames.
+    """Write an mp4 (``mp4v``) with kept tracks drawn over the frames (frames drawn in this thread
+    while the previous ones are encoded in another).
 
     frames : (T, H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool
     """
@@ -328,16 +347,40 @@ def write_video(path, frames, fps: float) -> Path:
 
 
 def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
-    """Stream RGB frames into ``path`` (written under a temporary name, then renamed)."""
+    """Stream RGB frames into ``path`` (written under a temporary name, then renamed). The frames
+    are produced (read, drawn) in this thread while a second one encodes them (OpenCV releases
+    the GIL), at most a few frames apart."""
+    import queue
+    import threading
+
     with _staged(path) as tmp:
         writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), tuple(size_wh))
         if not writer.isOpened():
             raise InputError(f"{path}: OpenCV cannot write mp4 video here")
+        pending: queue.Queue = queue.Queue(maxsize=4)
+        failed: list = []
+
+        def encode():
+            while (frame := pending.get()) is not None:
+                if not failed:
+                    try:
+                        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                    except Exception as exc:  # noqa: BLE001 - re-raised in the producing thread
+                        failed.append(exc)
+
+        worker = threading.Thread(target=encode, name="anthrotap-encode", daemon=True)
+        worker.start()
         try:
             for frame in frames:
-                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                if failed:
+                    break
+                pending.put(frame)
         finally:
+            pending.put(None)
+            worker.join()
             writer.release()
+        if failed:
+            raise failed[0]
     return Path(path)
 
 

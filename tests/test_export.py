@@ -108,3 +108,40 @@ def test_safe_name(name, stem):
             safe_name(name)
     else:
         assert safe_name(name) == stem and "/" not in safe_name(name)
+
+
+def test_overlay_dots_rings_and_trails_land_where_the_tracks_are():
+    from anthrotap.export import draw_overlay
+
+    frame = np.zeros((60, 80, 3), np.uint8)  # radius max(1, round(80 / 320)) = 1
+    tracks = np.full((3, 3, 2), np.nan)
+    tracks[0] = [[10, 10], [20, 10], [30, 10]]  # visible throughout: a trail and a dot at (30, 10)
+    tracks[1, 2] = [50, 40]  # occluded at t=2: a ring, centre untouched
+    tracks[2, 2] = [79, 59]  # in the corner: the dot is clipped to the image
+    visible = np.array([[True, True, True], [False, False, False], [True, True, True]])
+    colours = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
+    out = draw_overlay(frame, tracks, visible, 2, colours, trail=8)
+    assert (out[10, 30] == [255, 0, 0]).all() and (out[10, 31] == [255, 0, 0]).all()  # dot (radius 1)
+    assert out[10, 25, 0] > 0 and out[10, 15, 0] > 0 and out[40, 15].sum() == 0  # the trail, nothing else
+    assert out[40, 50].sum() == 0 and (out[40, 51] == [0, 255, 0]).all() and (out[39, 50] == [0, 255, 0]).all()
+    assert (out[59, 79] == [0, 0, 255]).all() and (out[58, 79] == [0, 0, 255]).all()
+    assert frame.sum() == 0  # the input frame is not drawn on
+
+
+def test_an_encoder_failure_leaves_no_overlay_file(tmp_path):
+    from anthrotap.export import write_overlay_video
+
+    frames = np.zeros((4, 32, 48, 3), np.uint8)
+    tracks, vis = labels(N=5, T=4)
+    path = write_overlay_video(tmp_path / "ok.mp4", frames, tracks, vis, 10.0)
+    assert read_frames(path)[0].shape == (4, 32, 48, 3)
+
+    def frames_that_fail():
+        yield frames[0]
+        raise RuntimeError("decode failed")
+
+    from anthrotap.export import _write_frames
+
+    with pytest.raises(RuntimeError, match="decode failed"):
+        _write_frames(tmp_path / "bad.mp4", frames_that_fail(), (48, 32), 10.0)
+    assert not (tmp_path / "bad.mp4").exists() and not list(tmp_path.glob("*bad*"))
