@@ -219,20 +219,26 @@ def _refine(uv: np.ndarray, heat: np.ndarray, kernel: int = 7, min_conf: float =
     """Landmarks (N, 2) in [0, 1] of the crop moved to the confidence-weighted centre of the
     model's heatmap (hm, hm, N) around them (mediapipe's RefineLandmarksFromHeatmapCalculator:
     a kernel x kernel window at the truncated heatmap cell, sigmoid confidences, only where the
-    window's best confidence reaches ``min_conf``)."""
+    window's best confidence reaches ``min_conf``). All landmarks at once; window cells outside
+    the heatmap weigh nothing."""
     hm = heat.shape[0]
     off = (kernel - 1) // 2
     out = uv.copy()
     cells = np.trunc(uv * hm).astype(np.int64)  # C++ float -> int truncation, as mediapipe's
-    inside = ((cells >= 0) & (cells < hm)).all(1)
+    idx = np.flatnonzero(((cells >= 0) & (cells < hm)).all(1))
+    if not len(idx):
+        return out
     steps = np.arange(-off, off + 1)
-    for i in np.flatnonzero(inside):
-        cols, rows = cells[i, 0] + steps, cells[i, 1] + steps
-        cols, rows = cols[(cols >= 0) & (cols < hm)], rows[(rows >= 0) & (rows < hm)]
-        w = _sigmoid(heat[rows[:, None], cols[None, :], i].astype(np.float64))
-        total = w.sum()
-        if w.max() >= min_conf and total > 0:
-            out[i] = ((w.sum(0) @ cols) / total / hm, (w.sum(1) @ rows) / total / hm)
+    cols, rows = cells[idx, :1] + steps, cells[idx, 1:] + steps  # (n, kernel) each
+    valid = ((rows >= 0) & (rows < hm))[:, :, None] & ((cols >= 0) & (cols < hm))[:, None, :]
+    values = heat[np.clip(rows, 0, hm - 1)[:, :, None], np.clip(cols, 0, hm - 1)[:, None, :], idx[:, None, None]]
+    w = np.where(valid, _sigmoid(values.astype(np.float64)), 0.0)  # (n, rows, cols)
+    total = w.sum((1, 2))
+    good = (w.max((1, 2)) >= min_conf) & (total > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = (w.sum(1) * cols).sum(1) / total / hm
+        y = (w.sum(2) * rows).sum(1) / total / hm
+    out[idx[good], 0], out[idx[good], 1] = x[good], y[good]
     return out
 
 
