@@ -7,7 +7,7 @@ the sampled vertices inside the image) are binned by the share of their sampled 
 renderer shows (the 300 vertices per person bench/mesh_recovery.py tracks; depth and face-id buffers, :func:`anthrotap.synth.referee.rendered_truth`; a
 person alone shows about half, the rest faces away). Tells detection misses from occlusion.
 
-    .venv/bin/python bench/detection_recall.py [--scene "crowd 6 line-up"] [--fps 30] [--frames 60]
+    .venv/bin/python bench/detection_recall.py [--scene "crowd 6 line-up"] [--fps 30] [--frames 60] [--detection JSON]
 """
 
 import argparse
@@ -31,7 +31,7 @@ from bench.mesh_recovery import SCENES  # noqa: E402
 BINS = ((0.0, 0.15), (0.15, 0.3), (0.3, 0.4), (0.4, 1.01))
 
 
-def detection_recall(scene_name: str, fps: float, frames: int) -> dict:
+def detection_recall(scene_name: str, fps: float, frames: int, config: DetectionConfig | None = None) -> dict:
     body = load_body_model()
     scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **SCENES[scene_name]), body)
     video = render_scene(scene, body.rest_vertices, style="person")
@@ -42,7 +42,7 @@ def detection_recall(scene_name: str, fps: float, frames: int) -> dict:
     in_view = truth.in_view.reshape(P, len(ids), T).mean(1) >= 0.5
     K = scene.intrinsics
     t0 = time.perf_counter()
-    det = detect_people(video, fps, DetectionConfig())
+    det = detect_people(video, fps, config or DetectionConfig())
     seconds = time.perf_counter() - t0
     found = np.zeros((P, T), bool)
     for t in range(T):
@@ -71,8 +71,10 @@ def main():
     parser.add_argument("--scene", default="crowd 6 line-up", choices=list(SCENES))
     parser.add_argument("--fps", type=float, default=30.0)
     parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--detection", type=json.loads, default={},
+                        help='DetectionConfig fields, as JSON: \'{"min_detection_confidence": 0.5}\'')
     args = parser.parse_args()
-    print(json.dumps(detection_recall(args.scene, args.fps, args.frames), indent=1))
+    print(json.dumps(detection_recall(args.scene, args.fps, args.frames, DetectionConfig(**args.detection)), indent=1))
 
 
 if __name__ == "__main__":

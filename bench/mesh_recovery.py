@@ -10,7 +10,7 @@ Real clip: people found per frame, share of frames with each person fitted, fit 
 overlay video. Speed: detection frames/s and fitting person-frames/s at 640x360, medians.
 
     .venv/bin/python bench/mesh_recovery.py [--part synthetic real speed referee calls] [--fps 30 10] [--scenes ...]
-        [--frames 60] [--json out.json] [--out outputs/bench_mesh]
+        [--frames 60] [--json out.json] [--out outputs/bench_mesh] [--detection JSON]
 """
 
 import argparse
@@ -250,13 +250,15 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--runtime", choices=["litert", "mediapipe"], default="litert",
                         help="BlazePose runtime for the synthetic and real parts (DetectionConfig.runtime)")
+    parser.add_argument("--detection", type=json.loads, default={},
+                        help='other DetectionConfig fields for the synthetic part, as JSON: \'{"small_tile_every": 16}\'')
     args = parser.parse_args()
     body = load_body_model()
     ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))
     report = {}
     from anthrotap.mesh.detect import DetectionConfig
 
-    mesh_config = MeshRecoveryConfig(detection=DetectionConfig(runtime=args.runtime))
+    mesh_config = MeshRecoveryConfig(detection=DetectionConfig(runtime=args.runtime, **args.detection))
     if "synthetic" in args.part:
         rows = []
         for fps in args.fps:

@@ -64,6 +64,29 @@ def test_pruned_chain_equals_the_full_chain(body, keypoint_model, rng):
         KeypointModel(body, active_bones=[0, 1])
 
 
+def test_rows_sharing_shapes_match_the_full_mesh(body, keypoint_model, rng):
+    """``points(..., shape_index=)`` (one matrix product per shape, rows in any order) gives each
+    row the keypoints of its own shape's full skinned mesh."""
+    from anthrotap.mesh.fit import POSE_STD
+
+    bones = [body.bone_index(b) for b in POSE_STD]
+    pruned = KeypointModel(body, active_bones=bones)
+    shapes = rng.uniform(0.1, 0.9, (3, 6)).astype(np.float32)
+    which = np.array([2, 0, 0, 1, 2, 1, 0])  # unsorted, every shape used
+    B = len(which)
+    sub = (rng.normal(size=(B, len(bones), 3)) * 0.4).astype(np.float32)
+    pose = np.zeros((B, body.n_bones, 3), np.float32)
+    pose[:, bones] = sub
+    orient = rng.normal(size=(B, 3)).astype(np.float32)
+    transl = rng.normal(size=(B, 3)).astype(np.float32) + [0, 0, 4]
+    reference = keypoint_model.from_vertices(body.posed_vertices(pose, shapes[which], orient, transl))
+    coeffs, E = pruned.shape_coefficients(torch.from_numpy(shapes))
+    index = torch.from_numpy(which)
+    got = pruned.points(pruned.bone_transforms(torch.from_numpy(sub), E[index]), coeffs,
+                        torch.from_numpy(orient), torch.from_numpy(transl), shape_index=index).numpy()
+    np.testing.assert_allclose(got, reference, atol=5e-5)  # metres
+
+
 def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
     kp = keypoint_model.from_vertices(body.rest_vertices[None])[0]
     names = keypoint_model.names

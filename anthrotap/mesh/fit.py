@@ -224,18 +224,19 @@ def _silhouette_terms(sil, rp, rt, height) -> "_SilhouetteTerms | None":
                             torch.as_tensor(rows), t(height[rows]), vmodel, cfg)
 
 
-def _silhouette_loss(terms, bones_posed, coeffs_v, transl, R, Kt, huber: float, cache: dict) -> torch.Tensor:
+def _silhouette_loss(terms, bones_posed, coeffs_v, shape_index, transl, R, Kt, huber: float, cache: dict) -> torch.Tensor:
     """Silhouette loss summed over the rows with masks (per cent of the box height, Huber): projected
     vertices outside the mask (distance to it) + mask outline points farther from the nearest
     projected vertex than the vertices' own spacing.
 
     bones_posed : the batch's :meth:`KeypointModel.bone_transforms` (shared with the keypoints)
+    coeffs_v, shape_index : the vertex subset's per-track coefficients (S, V, J', 4) and each masked row's track
     cache : a dict kept across the steps of one fit: the vertices' spacing is measured on the
         first call and every 10th after it (it follows the body's image size, which barely moves
         between steps)
     """
     dt, squares, pts, valid, rows, h, vmodel, cfg = terms  # a _SilhouetteTerms
-    verts = vmodel.points(bones_posed[rows], coeffs_v, transl=transl[rows], global_rotation=R[rows])
+    verts = vmodel.points(bones_posed[rows], coeffs_v, transl=transl[rows], global_rotation=R[rows], shape_index=shape_index)
     z = verts[..., 2].clamp(min=1e-3)
     xy = torch.stack([Kt[0] * verts[..., 0] / z + Kt[2], Kt[1] * verts[..., 1] / z + Kt[3]], -1)  # (n, Vs, 2)
     # grid_sample's CPU backward writes out of bounds for NaN coordinates (a segfault): keep the
@@ -361,9 +362,10 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         opt.zero_grad()
         if it <= config.shape_iterations or not config.fit_shape:
             phen = torch.sigmoid(shape_logit)
-            coeffs, rbp = model.shape_coefficients(phen)
+            rest = model.rest_model(phen)  # one rest mesh per shape for both point sets
+            coeffs, rbp = model.shape_coefficients(phen, rest)
             if sil_terms is not None:  # (the shape is fitted before the silhouette term starts)
-                coeffs_v = sil_terms.vmodel.shape_coefficients(phen)[0]
+                coeffs_v = sil_terms.vmodel.shape_coefficients(phen, rest)[0]
             if it == config.shape_iterations:  # shape frozen from here on: no more rest-model gradients
                 shape_logit.requires_grad_(False)
                 phen, coeffs, rbp = phen.detach(), coeffs.detach(), rbp.detach()
@@ -371,10 +373,10 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         bones_posed = model.bone_transforms(pose, rbp[track_t])
-        kp3 = model.points(bones_posed, coeffs[track_t], transl=transl, global_rotation=R)
+        kp3 = model.points(bones_posed, coeffs, transl=transl, global_rotation=R, shape_index=track_t)
         loss = data_loss(kp3, all_rows).sum()
         if sil_terms is not None and it >= sil_terms.config.start * config.iterations:
-            loss = loss + _silhouette_loss(sil_terms, bones_posed, coeffs_v[track_t[sil_terms.rows]], transl, R, Kt,
+            loss = loss + _silhouette_loss(sil_terms, bones_posed, coeffs_v, track_t[sil_terms.rows], transl, R, Kt,
                                            config.huber_2d, sil_cache)
         loss = loss + config.weight_pose_prior * ((pose / std[:, None]) ** 2).sum()
         loss = loss + config.weight_shape_prior * (((phen - 0.5) / 0.25) ** 2).sum()
@@ -392,7 +394,8 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         full = _full_pose(pose, bones, J)
-        kp3 = model.keypoints(pose, coeffs[track_t], rbp[track_t], transl=transl, global_rotation=R).numpy()
+        kp3 = model.points(model.bone_transforms(pose, rbp[track_t]), coeffs, transl=transl, global_rotation=R,
+                           shape_index=track_t).numpy()
         orient = _log(R).numpy()
     proj = np.stack([K.fx * kp3[..., 0] / kp3[..., 2] + K.cx, K.fy * kp3[..., 1] / kp3[..., 2] + K.cy], -1)
     confident = c2d >= config.min_confidence

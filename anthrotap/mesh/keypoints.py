@@ -90,6 +90,16 @@ class KeypointModel:
         for i in range(1, len(kept)):
             level_of[i] = level_of[int(self._kept_parent[i])] + 1
         self._levels = [torch.tensor([i for i in range(len(kept)) if level_of[i] == lv]) for lv in range(1, max(level_of) + 1)]
+        # a slot's parent always lies in the level before its own: each level is posed from the
+        # previous level's poses alone (no copy of the whole chain per level), then the levels
+        # are put back in slot order
+        where = {0: 0}
+        for level in self._levels:
+            where.update({int(s): j for j, s in enumerate(level)})
+        self._parent_in_level = [torch.tensor([where[int(self._kept_parent[s])] for s in level]) for level in self._levels]
+        level_order = torch.cat([torch.tensor([0])] + self._levels)
+        self._slot_order = torch.empty_like(level_order)
+        self._slot_order[level_order] = torch.arange(len(level_order))
         self._ref_orient = model.reference_bone_orientations.to(torch.float32)[self._kept[1:]]  # (A, 3, 3)
         self._input_order = torch.tensor([self.active_bones.index(b) for b in kept[1:]])  # caller's order -> slots
 
@@ -105,12 +115,22 @@ class KeypointModel:
     def n_keypoints(self) -> int:
         return len(self.names)
 
-    def shape_coefficients(self, phenotype: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def rest_model(self, phenotype: torch.Tensor) -> dict:
+        """Anny's rest model of each shape (S, 6) -> {"rest_vertices", "rest_bone_poses", ...}:
+        the costly part of :meth:`shape_coefficients`, shareable between models of one body."""
+        model = self.body.anny
+        S = phenotype.shape[0]
+        blend = model._get_phenotype_blendshape_coefficients(
+            phenotype, torch.zeros(S, len(model.local_change_labels)), torch.zeros(S, len(model.facial_action_labels)))
+        return model.get_rest_model(blend)
+
+    def shape_coefficients(self, phenotype: torch.Tensor, rest: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-shape terms.
 
         Parameters
         ----------
         phenotype : (S, 6) in [0, 1]
+        rest : :meth:`rest_model` of ``phenotype`` when already computed (by a model of the same body)
 
         Returns
         -------
@@ -118,11 +138,8 @@ class KeypointModel:
             the root and the A posed bones
         rest_bone_poses : (S, J, 4, 4); with ``active_bones``, the chain constants E (S, A + 1, 4, 4)
         """
-        model = self.body.anny
         S = phenotype.shape[0]
-        blend = model._get_phenotype_blendshape_coefficients(
-            phenotype, torch.zeros(S, len(model.local_change_labels)), torch.zeros(S, len(model.facial_action_labels)))
-        rest = model.get_rest_model(blend)
+        rest = self.rest_model(phenotype) if rest is None else rest
         verts = rest["rest_vertices"][:, self.support]
         homogeneous = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)
         # c[s, k, j] = sum over entries (v, j, w) of W[k, v] w [r_v; 1]
@@ -180,11 +197,22 @@ class KeypointModel:
         transforms, _ = self.body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
         return transforms
 
-    def points(self, transforms, coeffs, global_orient=None, transl=None, global_rotation=None) -> torch.Tensor:
+    def points(self, transforms, coeffs, global_orient=None, transl=None, global_rotation=None,
+               shape_index=None) -> torch.Tensor:
         """(B, K, 3) camera-frame points from :meth:`bone_transforms` and this model's coefficients
-        (arguments as :meth:`keypoints`)."""
+        (arguments as :meth:`keypoints`).
+
+        shape_index : (B,) int, optional: row b uses shape ``shape_index[b]`` of ``coeffs`` (S, K,
+            J', 4), as ``coeffs[shape_index]`` would give but without that (B, K, J', 4) copy: one
+            matrix product per shape. A ``coeffs`` with a leading 1 is shared by every row the same way.
+        """
         B = transforms.shape[0]
-        kp = torch.einsum("bjrc,bkjc->bkr", transforms[:, :, :3, :], coeffs.expand(B, -1, -1, -1))
+        if shape_index is None and coeffs.shape[0] == 1 and B > 1:
+            shape_index = torch.zeros(B, dtype=torch.long)
+        if shape_index is None:
+            kp = torch.einsum("bjrc,bkjc->bkr", transforms[:, :, :3, :], coeffs.expand(B, -1, -1, -1))
+        else:
+            kp = self._points_by_shape(transforms, coeffs, torch.as_tensor(shape_index))
         kp = kp @ self._to_camera.T
         if global_orient is not None:
             global_rotation = _rotvec_to_matrix(global_orient)
@@ -192,6 +220,27 @@ class KeypointModel:
             kp = kp @ global_rotation.transpose(-1, -2)
         if transl is not None:
             kp = kp + transl[:, None]
+        return kp
+
+    @staticmethod
+    def _points_by_shape(transforms, coeffs, shape_index) -> torch.Tensor:
+        """sum_jc T[b, j, r, c] coeffs[shape_index[b], k, j, c] -> (B, K, 3), one GEMM per shape."""
+        B, J = transforms.shape[:2]
+        S, K = coeffs.shape[:2]
+        order = None
+        if B > 1 and bool((shape_index[1:] < shape_index[:-1]).any()):  # group the rows by shape
+            order = torch.argsort(shape_index, stable=True)
+            transforms, shape_index = transforms[order], shape_index[order]
+        rows = transforms[:, :, :3, :].permute(0, 2, 1, 3).reshape(B, 3, J * 4)
+        flat = coeffs.reshape(S, K, J * 4)
+        parts, start = [], 0
+        for s, n in enumerate(torch.bincount(shape_index, minlength=S).tolist()):
+            if n:
+                parts.append((rows[start:start + n].reshape(n * 3, J * 4) @ flat[s].T).reshape(n, 3, K))
+                start += n
+        kp = torch.cat(parts).transpose(1, 2)
+        if order is not None:
+            kp = kp[torch.argsort(order)]
         return kp
 
     def _pruned_poses(self, active_pose, E):
@@ -204,10 +253,10 @@ class KeypointModel:
         U = self._ref_orient
         D = U.transpose(-1, -2) @ _rotvec_to_matrix(active_pose[:, self._input_order]) @ U  # 'local-ref' axes
         local = torch.cat([E[:, 1:, :, :3] @ D, E[:, 1:, :, 3:]], -1)  # E_c D'_c, (B, A, 4, 4)
-        W = torch.cat([E[:, :1], local], 1)
-        for level in self._levels:  # slots of one depth of the pruned chain, parents already posed
-            W = W.index_copy(1, level, W[:, self._kept_parent[level]] @ local[:, level - 1])
-        return W
+        posed = [E[:, :1]]  # per depth of the pruned chain, its slots' poses (parents one level up)
+        for level, parent in zip(self._levels, self._parent_in_level):
+            posed.append(posed[-1][:, parent] @ local[:, level - 1])
+        return torch.cat(posed, 1)[:, self._slot_order]
 
     def from_vertices(self, vertices) -> np.ndarray:
         """(B, V, 3) posed vertices -> (B, K, 3) keypoints by the full regressor (reference path)."""
