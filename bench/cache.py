@@ -6,7 +6,7 @@ filter's decisions.
 Target: the filter-only re-run (a new filter setting, into the same output folder) costs at most
 3% of the cold run.
 
-    .venv/bin/python bench/cache.py [--frames 90] [--repeats 3] [--json out.json]
+    .venv/bin/python bench/cache.py [--frames 90] [--repeats 3] [--json out.json] [--profile out.prof]
 """
 
 import argparse
@@ -54,6 +54,8 @@ def main():
     parser.add_argument("--frames", type=int, default=90)
     parser.add_argument("--repeats", type=int, default=3, help="cached and filter-only runs are repeated (medians)")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--profile", type=Path, help="cProfile the last filter-only run into this file and print "
+                        "its 30 costliest calls (cumulative)")
     args = parser.parse_args()
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
@@ -91,9 +93,18 @@ def main():
                 # source video copy and the mesh overlay do not depend on it and are kept
                 retuned = params.model_copy(update={"config": config.model_copy(
                     update={"filtering": FilterParams(tau_dist=1.5 + 0.25 * i)})})
+                profiler = None
+                if args.profile and i == args.repeats - 1:
+                    import cProfile
+
+                    profiler = cProfile.Profile()
+                    profiler.enable()
                 t0 = time.perf_counter()
                 again = annotate(retuned)
                 filter_only.append(time.perf_counter() - t0)
+                if profiler:
+                    profiler.disable()
+                    profiler.dump_stats(str(args.profile))
                 hits = again["videos"][0]["cache_hit"]
                 assert hits["mesh_recovery"] and hits["flow"] and not hits["filtering"]
         T = cold["videos"][0]["frames"]
@@ -114,6 +125,10 @@ def main():
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(figures, indent=1))
+    if args.profile:
+        import pstats
+
+        pstats.Stats(str(args.profile)).sort_stats("cumulative").print_stats(30)
     ok = figures["filter_only_over_cold"] <= 0.03
     print(f"filter-only re-run / cold = {figures['filter_only_over_cold']:.3f} (target <= 0.03: {'met' if ok else 'NOT met'})")
     if args.json:

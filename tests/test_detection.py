@@ -120,3 +120,25 @@ def test_tile_detector_circles_lie_on_the_people(clip, detections):
     assert len(near) >= 2 and 1 < np.median(near) < 3 and ((near > 0.5) & (near < 4)).mean() >= 0.85, np.round(near, 2)
     tiles_only = detect_people(frames[searched[0]:searched[0] + 1], fps, config)
     assert tiles_only.count[0] >= 1
+
+
+def test_search_backoff_searches_less_and_keeps_the_people(clip, detections, monkeypatch):
+    """With nobody new and nobody lost, the LiteRT pass doubles its search intervals (here up to
+    4x): fewer detector runs on the real clip, mostly the same people found. Not free: in 7 of
+    these 30 frames (measured) someone the fixed schedule finds is not found, which is why it is
+    not the default (docs/mesh_recovery.md)."""
+    from anthrotap.mesh import blazepose
+
+    frames, fps = clip
+    runs = []
+    detect = blazepose.BlazePose.detect
+    monkeypatch.setattr(blazepose.BlazePose, "detect", lambda self, image: runs.append(1) or detect(self, image))
+    backed = detect_people(frames, fps, DetectionConfig(search_backoff=4))
+    n_backed = len(runs)
+    runs.clear()
+    fixed = detect_people(frames, fps, DetectionConfig(search_backoff=1))
+    assert n_backed < 0.6 * len(runs), (n_backed, len(runs))
+    np.testing.assert_array_equal(fixed.count, detections.count)  # 1: the default schedule
+    found = lambda d: [keypoint_boxes(d.keypoints[t, :d.count[t]], d.confidence[t, :d.count[t]]) for t in range(len(frames))]
+    same = [len(a) == 0 or (len(b) and (box_iou(a[:, None], b[None]) > 0.5).any(1).all()) for a, b in zip(found(fixed), found(backed))]
+    assert np.mean(same) >= 0.7, np.flatnonzero(~np.array(same))

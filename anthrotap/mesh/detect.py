@@ -59,6 +59,10 @@ class DetectionConfig(BaseModel):
         "docs/mesh_recovery.md)")
     detect_every: int = Field(4, ge=1, description="LiteRT runtime: the person detector runs on the whole frame every "
                               "n-th frame and whenever a tracked person was lost (people are tracked in between)")
+    search_backoff: int = Field(1, ge=1, description="LiteRT runtime: while the searches (the whole-frame detector "
+                                "and the tiles) find nobody new and nobody tracked is lost, their intervals double, up "
+                                "to this many times detect_every / tile_every / small_tile_every (1: fixed intervals); "
+                                "a new or lost person resets them")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
@@ -302,6 +306,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
 
     records, chains, tracked = [], [], []  # per frame [(person, mask affine, pose)]; chains [(t, i)]
+    stretch = 1  # the searches' intervals are this many times the configured ones (search_backoff)
     for t in range(T):
         full = frames[t]
         work = full if scale == 1.0 else cv2.resize(full, size, interpolation=cv2.INTER_AREA)
@@ -312,14 +317,19 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
                 found.append(in_frame(pose, kk) + (chain,))
         found = _distinct(found)
         lost = len(found) < len(tracked)
+        if lost:
+            stretch = 1
         rois = []  # (roi in frame pixels, circle radius)
-        if not tracked or lost or t % config.detect_every == 0:
+        searched = False
+        if not tracked or lost or t % (config.detect_every * stretch) == 0:
             rois += [(r.scaled(k), r.size * k / 2.5) for r, _ in bp.detect(work)]
+            searched = True
         if t in tile_set:
             side_full = min(H, W)
             for left, top, side in tiles:
-                if not _scheduled(t, side, side_full, config):
+                if not _scheduled(t, side, side_full, config, stretch):
                     continue
+                searched = True
                 tile = full[top:top + side, left:left + side]
                 if side > config.max_side:
                     tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
@@ -340,6 +350,8 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
             if np.isfinite(box).all() and all(box_overlap(box, keypoint_boxes(f[0][0], f[0][1])) < 0.5 for f in found):
                 found = _distinct(found + [new])
         found = found[:config.num_poses]
+        if searched:  # nobody new: search less often (up to search_backoff times); someone new: as configured
+            stretch = 1 if any(f[4] is None for f in found) else min(2 * stretch, config.search_backoff)
         tracked = []
         for i, (person, nxt, A, pose, chain) in enumerate(found):
             if chain is None:  # a new person
@@ -541,9 +553,10 @@ def _tile_windows(H: int, W: int, levels: int = 1) -> list[tuple[int, int, int]]
     return out
 
 
-def _scheduled(t: int, side: int, full: int, config: DetectionConfig) -> bool:
-    """Whether a tile of this side is searched in frame t (small tiles every small_tile_every-th frame)."""
-    return not (t % config.small_tile_every if side < full else t % config.tile_every)
+def _scheduled(t: int, side: int, full: int, config: DetectionConfig, stretch: int = 1) -> bool:
+    """Whether a tile of this side is searched in frame t (small tiles every small_tile_every-th
+    frame; ``stretch`` times the intervals)."""
+    return not (t % (config.small_tile_every * stretch) if side < full else t % (config.tile_every * stretch))
 
 
 def _tile_candidates(frames, tile_frames: list[int], tiles, config: DetectionConfig, masks: "MaskPool | None" = None,
