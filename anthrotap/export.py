@@ -6,6 +6,7 @@ point is occluded or filtered out; conversion happens only here.
 """
 
 import contextlib
+import functools
 import glob
 import os
 import pickle
@@ -219,13 +220,17 @@ def _colours(n: int) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
 
 
+@functools.lru_cache(maxsize=16)
 def _stamp(radius: int, filled: bool) -> np.ndarray:
-    """(S, 2) integer (dx, dy) offsets of a dot (``filled``) or a one-pixel ring of ``radius``."""
+    """(S, 2) integer (dx, dy) offsets of a dot (``filled``) or a one-pixel ring of ``radius``
+    (cached: read only)."""
     d = np.arange(-radius, radius + 1)
     dx, dy = np.meshgrid(d, d)
     r = np.hypot(dx, dy)
     keep = r <= radius + 0.5 if filled else np.abs(r - radius) <= 0.5
-    return np.stack([dx[keep], dy[keep]], 1)
+    offsets = np.stack([dx[keep], dy[keep]], 1)
+    offsets.setflags(write=False)
+    return offsets
 
 
 def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.ndarray:

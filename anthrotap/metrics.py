@@ -55,17 +55,48 @@ def trajectory_complexity_per_track(tracks, visible, size_hw) -> np.ndarray:
     Returns
     -------
     complexity : (N,) float64, NaN for tracks without a run of >= 4 visible points
+
+    Every run of every track at once: a turning angle needs three consecutive visible points, an
+    angular acceleration four; numpy's ``unwrap`` of a run's angles changes a difference only
+    where it reaches pi, by whole turns, so each acceleration is the difference of two
+    consecutive angles taken into (-pi, pi] there (as :func:`_segment_complexity`, which is the
+    per-run reference).
     """
     dims: dict = {}
     X = as_array(tracks, "tracks", "N,T,2", dims, dtype=np.float64)
     vis = as_array(visible, "visible", "N,T", dims).astype(bool) & np.isfinite(X).all(-1)
+    N, T = dims["N"], dims["T"]
+    out = np.full(N, np.nan)
+    if T < MIN_SEGMENT_POINTS:
+        return out
     H, W = size_hw
-    Xn = X / np.array([W, H], np.float64)
-    out = np.full(dims["N"], np.nan)
-    for i in range(dims["N"]):  # runs differ in length per track; each run is vectorised
-        values = [_segment_complexity(Xn[i, a:b]) for a, b in visible_runs(vis[i]) if b - a >= MIN_SEGMENT_POINTS]
-        if values:
-            out[i] = float(np.mean(values))
+    Xn = np.where(vis[..., None], X, 0.0) / np.array([W, H], np.float64)
+    u = np.diff(Xn, axis=1)  # (N, T-1, 2)
+    cross = u[:, :-1, 0] * u[:, 1:, 1] - u[:, :-1, 1] * u[:, 1:, 0]
+    dot = (u[:, :-1] * u[:, 1:]).sum(-1)
+    theta = np.arctan2(cross, dot)  # (N, T-2): the turn at points k..k+2
+    dd = np.diff(theta, axis=1)  # (N, T-3): uses points k..k+3
+    wrapped = np.mod(dd + np.pi, 2 * np.pi) - np.pi
+    wrapped[(wrapped == -np.pi) & (dd > 0)] = np.pi
+    alpha = np.abs(np.where(np.abs(dd) < np.pi, dd, wrapped))
+    ok = vis[:, :-3] & vis[:, 1:-2] & vis[:, 2:-1] & vis[:, 3:]  # four visible points: one run
+    # run ids: a new run starts at every visible point whose predecessor is not visible
+    starts = vis & ~np.concatenate([np.zeros((N, 1), bool), vis[:, :-1]], 1)
+    run = np.cumsum(starts.ravel()).reshape(N, T) - 1  # (N, T), meaningful where visible
+    seg = run[:, :-3][ok]  # the run of each acceleration
+    if not len(seg):
+        return out
+    n_runs = int(run.max()) + 1
+    seg_sum = np.bincount(seg, weights=alpha[ok], minlength=n_runs)
+    seg_n = np.bincount(seg, minlength=n_runs)
+    run_track = np.zeros(n_runs, np.int64)
+    run_track[run[starts]] = np.nonzero(starts)[0]
+    run_length = np.bincount(run[vis], minlength=n_runs)
+    used = np.flatnonzero((seg_n > 0) & (run_length >= MIN_SEGMENT_POINTS))
+    per_track_sum = np.bincount(run_track[used], weights=seg_sum[used] / seg_n[used], minlength=N)
+    per_track_n = np.bincount(run_track[used], minlength=N)
+    has = per_track_n > 0
+    out[has] = per_track_sum[has] / per_track_n[has]
     return out
 
 

@@ -52,6 +52,27 @@ class TestComplexity:
         assert np.isnan(per[1])
         assert trajectory_complexity(X, vis, SQUARE) == pytest.approx(3 * np.pi / 8)
 
+    def test_all_runs_at_once_equal_the_per_run_reference(self, rng):
+        """The vectorised per-track figure equals the mean of _segment_complexity (numpy's unwrap
+        per run) over each track's runs of >= 4 points, turns near +-pi included."""
+        from anthrotap.metrics import MIN_SEGMENT_POINTS, _segment_complexity, visible_runs
+
+        X = rng.normal(size=(60, 40, 2)).cumsum(1) * 20
+        X[::7, ::3] = X[::7, ::3] * -1  # sharp reversals: differences of turns beyond pi
+        X[5, 10] = np.nan
+        vis = rng.uniform(size=(60, 40)) > 0.25
+        vis[3] = False
+        got = trajectory_complexity_per_track(X, vis, (480, 640))
+        Xn = X / np.array([640, 480])
+        ok = vis & np.isfinite(X).all(-1)
+        for i in range(60):
+            runs = [_segment_complexity(Xn[i, a:b]) for a, b in visible_runs(ok[i]) if b - a >= MIN_SEGMENT_POINTS]
+            if runs:
+                assert got[i] == pytest.approx(np.mean(runs), rel=1e-12, abs=1e-12)
+            else:
+                assert np.isnan(got[i])
+        assert np.isfinite(got).sum() > 40
+
     def test_translation_invariant(self, rng):
         X = rng.normal(size=(5, 20, 2)).cumsum(1)
         vis = rng.uniform(size=(5, 20)) > 0.2
