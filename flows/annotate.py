@@ -5,6 +5,7 @@ change of filter settings recomputes only filtering and what follows.
 No ``from __future__ import annotations`` here: Prefect reads the pydantic parameter types.
 """
 
+import functools
 import time
 from pathlib import Path
 
@@ -90,6 +91,14 @@ def shard_of(name: str, num_shards: int) -> int:
 def annotate_one(source: VideoSource, params: AnnotateParameters) -> dict:
     """All stages of one video; returns its summary row (stage timings and cache hits included)."""
     return _pipeline(source, params, inline=False)
+
+
+@functools.lru_cache(maxsize=8)
+def _per_video_flow(concurrency: int):
+    """:func:`annotate_one` with a task runner of ``concurrency`` threads. Built once per value:
+    ``with_options`` costs about 0.2 s (measured in a filter-only re-run's profile), and Prefect
+    duplicates the runner for every flow run, so one object serves them all."""
+    return annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=concurrency))
 
 
 @task(name="annotate-video", cache_policy=NO_CACHE)
@@ -214,7 +223,7 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
             collect(source, outcome)
     else:
         for i, source in enumerate(sources):
-            per_video = annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=params.concurrency))
+            per_video = _per_video_flow(params.concurrency)
             collect(source, _outcome(per_video(source, params, return_state=True)))
             update_progress_artifact(progress, progress=100.0 * (i + 1) / max(len(sources), 1))
     for row in rows:
