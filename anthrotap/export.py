@@ -249,11 +249,12 @@ def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.
     if seg_ok.any():
         n, s = np.nonzero(seg_ok)
         packed = colours.astype(np.int64) @ np.array([1 << 16, 1 << 8, 1])  # one integer per colour
-        keys, group = np.unique(packed[n], return_inverse=True)
-        lines = np.stack([seg_a[n, s], seg_b[n, s]], 1).round().astype(np.int32)  # (L, 2, 2)
-        for g, key in enumerate(keys):
+        keys, group, counts = np.unique(packed[n], return_inverse=True, return_counts=True)
+        order = np.argsort(group.reshape(-1), kind="stable")  # segments grouped by colour
+        lines = np.stack([seg_a[n[order], s[order]], seg_b[n[order], s[order]]], 1).round().astype(np.int32)  # (L, 2, 2)
+        for key, stop, count in zip(keys, np.cumsum(counts), counts):
             colour = (int(key >> 16), int(key >> 8 & 255), int(key & 255))
-            cv2.polylines(out, lines[group.reshape(-1) == g], False, colour, 1, cv2.LINE_AA)
+            cv2.polylines(out, lines[stop - count:stop], False, colour, 1, cv2.LINE_AA)
     point = tracks[:, t]
     ok = np.isfinite(point).all(-1)
     for filled in (False, True):  # dots over rings
@@ -262,10 +263,10 @@ def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.
             continue
         offsets = _stamp(radius, filled)
         centre = np.round(point[who]).astype(np.int64)  # (n, 2)
-        xy = centre[:, None, :] + offsets[None]  # (n, S, 2)
-        inside = (xy[..., 0] >= 0) & (xy[..., 0] < W) & (xy[..., 1] >= 0) & (xy[..., 1] < H)
-        col = np.broadcast_to(colours[who][:, None], xy.shape[:2] + (3,))
-        out[xy[..., 1][inside], xy[..., 0][inside]] = col[inside]
+        x, y = centre[:, :1] + offsets[:, 0], centre[:, 1:] + offsets[:, 1]  # (n, S) each
+        inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+        # point-major pixel order, so each point's colour repeats over its own pixels
+        out.reshape(-1, 3)[(y * W + x)[inside]] = np.repeat(colours[who], inside.sum(1), axis=0)
     return out
 
 
