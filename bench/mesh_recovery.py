@@ -11,6 +11,7 @@ overlay video. Speed: detection frames/s and fitting person-frames/s at 640x360,
 
     .venv/bin/python bench/mesh_recovery.py [--part synthetic real speed referee calls] [--fps 30 10] [--scenes ...]
         [--frames 60] [--json out.json] [--out outputs/bench_mesh] [--detection JSON]
+        [--seed-offsets 0 1 2]
 """
 
 import argparse
@@ -111,6 +112,22 @@ def print_synthetic(rows) -> None:
               f"{100 * f['erroneous_share_after']:.1f} | {f['labelled_points_per_person_frame']:.1f} | "
               f"{o['delta_avg_after']:.3f} | {100 * o['erroneous_share_after']:.1f} | "
               f"{o['labelled_points_per_person_frame']:.1f} |", flush=True)
+
+
+def print_seed_means(rows, args) -> None:
+    """Per scene and rate, the mean and spread over the seeds run (``--seed-offsets``)."""
+    print("\n| scene | fps | seeds | d_avg mean (min-max) | err% mean | pts/pf mean | meshed mean (min-max) | ID sw total |")
+    print("|" + "---|" * 8)
+    per = len(args.seed_offsets)
+    for i in range(0, len(rows), per):
+        group = rows[i:i + per]
+        d = [r["fit"]["delta_avg_after"] for r in group]
+        m = [r["meshed_share"] for r in group]
+        print(f"| {args.scenes[(i // per) % len(args.scenes)]} | {group[0]['fps']:g} | {per} | {np.nanmean(d):.3f} "
+              f"({np.nanmin(d):.3f}-{np.nanmax(d):.3f}) | "
+              f"{100 * np.nanmean([r['fit']['erroneous_share_after'] for r in group]):.1f} | "
+              f"{np.mean([r['fit']['labelled_points_per_person_frame'] for r in group]):.1f} | "
+              f"{np.mean(m):.2f} ({min(m):.2f}-{max(m):.2f}) | {sum(r['identity_switches'] for r in group)} |", flush=True)
 
 
 def real_clip(out: Path):
@@ -250,6 +267,9 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--runtime", choices=["litert", "mediapipe"], default="litert",
                         help="BlazePose runtime for the synthetic and real parts (DetectionConfig.runtime)")
+    parser.add_argument("--seed-offsets", type=int, nargs="+", default=[0],
+                        help="run each synthetic scene with its seed plus each of these (e.g. 0 1 2: three "
+                             "seeds) and print the means; single 60-frame scenes move a lot with small changes")
     parser.add_argument("--detection", type=json.loads, default={},
                         help='other DetectionConfig fields for the synthetic part, as JSON: \'{"small_tile_every": 16}\'')
     args = parser.parse_args()
@@ -263,12 +283,17 @@ def main():
         rows = []
         for fps in args.fps:
             for name in args.scenes:
-                rows.append(synthetic(body, name, SCENES[name], args.frames, fps, ids, mesh_config))
-                print(f"{name} at {fps:g} fps: {json.dumps({k: v for k, v in rows[-1].items() if k not in ('fit', 'oracle')})}",
-                      flush=True)
+                for offset in args.seed_offsets:
+                    kw = dict(SCENES[name], seed=SCENES[name]["seed"] + offset)
+                    label = name if offset == 0 else f"{name} (seed {kw['seed']})"
+                    rows.append(synthetic(body, label, kw, args.frames, fps, ids, mesh_config))
+                    print(f"{label} at {fps:g} fps: "
+                          f"{json.dumps({k: v for k, v in rows[-1].items() if k not in ('fit', 'oracle')})}", flush=True)
         print(f"\nSynthetic scenes ({args.frames} frames, 640x360, 'person' style; label figures after filtering; "
               "truth from the renderer):\n")
         print_synthetic(rows)
+        if len(args.seed_offsets) > 1:
+            print_seed_means(rows, args)
         report["synthetic"] = rows
     if "referee" in args.part:
         report["referee"] = referee_agreement(body, ids)
