@@ -394,8 +394,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         full = _full_pose(pose, bones, J)
-        kp3 = model.points(model.bone_transforms(pose, rbp[track_t]), coeffs, transl=transl, global_rotation=R,
-                           shape_index=track_t).numpy()
+        kp3 = model.keypoints(pose, coeffs, rbp[track_t], transl=transl, global_rotation=R, shape_index=track_t).numpy()
         orient = _log(R).numpy()
     proj = np.stack([K.fx * kp3[..., 0] / kp3[..., 2] + K.cx, K.fy * kp3[..., 1] / kp3[..., 2] + K.cy], -1)
     confident = c2d >= config.min_confidence

@@ -165,7 +165,7 @@ class KeypointModel:
         return folded, E
 
     def keypoints(self, body_pose, coeffs, rest_bone_poses, global_orient=None, transl=None,
-                  global_rotation=None) -> torch.Tensor:
+                  global_rotation=None, shape_index=None) -> torch.Tensor:
         """Camera-frame keypoints.
 
         Parameters
@@ -176,13 +176,14 @@ class KeypointModel:
             or with a leading 1 to broadcast
         global_orient : (B, 3) axis-angle, camera frame; transl : (B, 3) metres
         global_rotation : (B, 3, 3) rotation matrices instead of ``global_orient``
+        shape_index : as :meth:`points` (``rest_bone_poses`` then indexed per row by the caller)
 
         Returns
         -------
         keypoints : (B, K, 3) float32 camera frame (x right, y down, z forward)
         """
         transforms = self.bone_transforms(body_pose, rest_bone_poses)
-        return self.points(transforms, coeffs, global_orient, transl, global_rotation)
+        return self.points(transforms, coeffs, global_orient, transl, global_rotation, shape_index)
 
     def bone_transforms(self, body_pose, rest_bone_poses) -> torch.Tensor:
         """(B, J', 4, 4) what :meth:`points` combines: the skinning transforms of all bones, or with
