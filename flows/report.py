@@ -1,6 +1,7 @@
 """Run reports: the per-video table row and markdown (with an overlay still), the dataset summary."""
 
 import base64
+import functools
 import json
 from pathlib import Path
 
@@ -106,63 +107,88 @@ def _sum_histograms(hists: list[dict]) -> dict:
 def summary_figure_png(summary: dict) -> bytes:
     """PNG of the dataset summary: people per frame (the paper's histogram), exported track
     lengths, labelled points and kept share per video, and complexity against diversity with this
-    run beside the paper's datasets."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    run beside the paper's datasets. Drawn with OpenCV (:mod:`flows.figure`): a filter-only
+    re-run draws it again, and matplotlib took 0.6 s of such a run for this figure."""
+    from .figure import Axes, Canvas, star
 
     rows = summary["videos"]
-    fig, ax = plt.subplots(2, 2, figsize=(11, 8), dpi=90)
+    canvas = Canvas(990, 720)
+    left, right, top, bottom = (75, 430), (570, 925), (40, 282), (385, 627)
+
     hist = summary["people_per_frame_histogram"]
-    ax[0, 0].bar(range(len(hist)), hist, color="#4c72b0")
-    ax[0, 0].set(title="people per frame", xlabel="people with a mesh", ylabel="frames")
-    ax[0, 0].set_xticks(range(len(hist)))
+    ax = Axes(canvas, (left[0], top[0], left[1], top[1]), (-0.6, max(len(hist), 1) - 0.4),
+              (0, max(hist, default=0) * 1.05 or 1))
+    ax.frame("people per frame", "people with a mesh", "frames", xticks=False)
+    ax.bars(hist, (76, 114, 176))
+    ax.category_labels([str(i) for i in range(len(hist))])
+
     lengths = summary["track_length_histogram"]
-    if lengths["counts"]:
-        edges = lengths["bins"]
-        labels = [f"{a}-{b - 1}" if b < 1 << 29 else f">={a}" for a, b in zip(edges[:-1], edges[1:])]
-        ax[0, 1].bar(labels, lengths["counts"], color="#55a868")
-        ax[0, 1].tick_params(axis="x", labelrotation=30, labelsize=8)
-    ax[0, 1].set(title="exported tracks by labelled-visible frames", xlabel="frames", ylabel="tracks")
-    names = [r["name"] for r in rows]
-    x = np.arange(len(rows))
-    ax[1, 0].bar(x, [r["labelled_points"] for r in rows], color="#8172b2")
-    ax[1, 0].set(title="labelled points and kept share per video", ylabel="labelled points")
-    ax[1, 0].set_xticks(x, names, rotation=30, ha="right", fontsize=7)
-    share = ax[1, 0].twinx()
-    share.plot(x, [r["tracks_kept"] / r["tracks"] if r["tracks"] else 0.0 for r in rows], "o-", color="#c44e52")
-    share.set(ylabel="kept share", ylim=(0, 1))
-    sc = ax[1, 1]
+    counts = lengths["counts"]
+    edges = lengths["bins"]
+    labels = [f"{a}-{b - 1}" if b < 1 << 29 else f">={a}" for a, b in zip(edges[:-1], edges[1:])]
+    ax = Axes(canvas, (right[0], top[0], right[1], top[1]), (-0.6, max(len(counts), 1) - 0.4),
+              (0, max(counts, default=0) * 1.05 or 1))
+    ax.frame("exported tracks by labelled-visible frames", "frames", "tracks", xticks=False)
+    ax.bars(counts, (85, 168, 104))
+    ax.category_labels(labels, scale=0.32)
+
+    points = [r["labelled_points"] for r in rows]
+    ax = Axes(canvas, (left[0], bottom[0], left[1], bottom[1]), (-0.6, max(len(rows), 1) - 0.4),
+              (0, max(points, default=0) * 1.05 or 1))
+    ax.frame("labelled points and kept share per video", "", "labelled points", xticks=False)
+    ax.bars(points, (129, 114, 178))
+    ax.category_labels([r["name"][-18:] for r in rows], scale=0.3)
+    share = ax.right_ticks((0, 1), "kept share")
+    share.points(np.arange(len(rows)), [r["tracks_kept"] / r["tracks"] if r["tracks"] else 0.0 for r in rows],
+                 (196, 78, 82), size=7, join=True)
+
+    comp = np.array([r["complexity"] for r in rows], float)
+    div = np.array([r["diversity"] for r in rows], float)
+    xs = np.concatenate([[c for c, _ in PAPER_DATASETS.values()], comp, [summary["complexity"]]])
+    ys = np.concatenate([[d for _, d in PAPER_DATASETS.values()], div, [summary["diversity"]]])
+    xs, ys = xs[np.isfinite(xs)], ys[np.isfinite(ys)]
+    pad_x, pad_y = 0.08 * (xs.max() - xs.min() or 1), 0.08 * (ys.max() - ys.min() or 0.1)
+    sc = Axes(canvas, (right[0], bottom[0], right[1], bottom[1]), (xs.min() - pad_x, xs.max() + pad_x),
+              (max(0.0, ys.min() - pad_y), ys.max() + pad_y))
+    sc.frame("trajectory complexity vs diversity", "complexity", "diversity")
     for name, (c, d) in PAPER_DATASETS.items():
-        sc.scatter(c, d, marker="s", color="grey")
-        sc.annotate(name, (c, d), textcoords="offset points", xytext=(4, 4), fontsize=8)
-    comp = [r["complexity"] for r in rows]
-    div = [r["diversity"] for r in rows]
-    sc.scatter(comp, div, s=12, color="#dd8452", alpha=0.6, label="videos of this run")
+        sc.points(c, d, (128, 128, 128), marker="s", size=8)
+        sc.annotate(name, c, d)
+    orange = (221, 132, 82)
+    sc.points(comp, div, orange, size=6, alpha=0.6)
     if np.isfinite(summary["complexity"]) and np.isfinite(summary["diversity"]):
-        sc.scatter(summary["complexity"], summary["diversity"], marker="*", s=200, color="#dd8452", label="this run")
-    sc.set(title="trajectory complexity vs diversity", xlabel="complexity", ylabel="diversity")
-    sc.legend(fontsize=8, loc="upper right")  # "best" searches the plot for a place: slow
-    # fixed margins (tight_layout measured every text: half the figure's cost)
-    fig.subplots_adjust(left=0.07, right=0.93, bottom=0.13, top=0.95, wspace=0.38, hspace=0.42)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
+        sc.points(summary["complexity"], summary["diversity"], orange, marker="*", size=11)
+    x1, y0 = right[1], bottom[0]  # legend, upper right
+    cv2.rectangle(canvas.image, (x1 - 140, y0 + 6), (x1 - 6, y0 + 48), (200, 200, 200), 1)
+    cv2.circle(canvas.image, (x1 - 127, y0 + 19), 3, orange, -1, cv2.LINE_AA)
+    canvas.text("videos of this run", x1 - 115, y0 + 19, 0.34, valign="center")
+    cv2.fillPoly(canvas.image, [star(x1 - 127, y0 + 36, 8)], orange, cv2.LINE_AA)
+    canvas.text("this run", x1 - 115, y0 + 36, 0.34, valign="center")
+    return canvas.png()
+
+
+@functools.lru_cache(maxsize=1)
+def _figure_code_digest() -> str:
+    """SHA-256 of the code that draws the figure (this module, :mod:`flows.figure`) and of the
+    OpenCV version that renders its text, so that a figure drawn by other code is drawn again."""
+    import hashlib
+
+    h = hashlib.sha256(cv2.__version__.encode())
+    for module in (Path(__file__), Path(__file__).with_name("figure.py")):
+        h.update(module.read_bytes())
+    return h.hexdigest()
 
 
 def _figure_inputs_digest(summary: dict) -> str:
-    """SHA-256 of what :func:`summary_figure_png` draws (not the run's seconds or cache hits)."""
+    """SHA-256 of what :func:`summary_figure_png` draws (not the run's seconds or cache hits) and
+    of the code that draws it."""
     import hashlib
 
     rows = [{k: r.get(k) for k in ("name", "labelled_points", "tracks_kept", "tracks", "complexity", "diversity")}
             for r in summary["videos"]]
     drawn = {"rows": rows, "people": summary["people_per_frame_histogram"],
              "lengths": summary["track_length_histogram"], "complexity": summary["complexity"],
-             "diversity": summary["diversity"], "paper": PAPER_DATASETS}
+             "diversity": summary["diversity"], "paper": PAPER_DATASETS, "code": _figure_code_digest()}
     return hashlib.sha256(json.dumps(drawn, sort_keys=True, default=str).encode()).hexdigest()
 
 
