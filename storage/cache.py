@@ -21,7 +21,9 @@ of passing as zeros. Verification hashes the stored files, so it never decompres
 
 Chunking: arrays whose first axis is time are chunked per frame (or a few frames), everything
 else in one chunk; Blosc zstd level 3 with bit shuffle (flow fields dominate the bytes; the flow
-task stores them as float16 rounded to 1/64 px, which compresses ~10x).
+task stores them as float16 rounded to 1/64 px, which compresses ~10x), except images (uint8
+with 3+ axes: the decoded frames), which use Blosc lz4 with bit shuffle: natural frames hardly
+compress, and lz4 writes and reads them 2-3x faster for 12% more bytes.
 
 The root is a local directory. Object stores (fsspec URLs) would replace the rename by
 "write the marker last" and are left for the scale-out issue.
@@ -55,6 +57,14 @@ _MARKER = "anthrotap_complete"
 _OPEN_ATTEMPTS = 5  # look-ups of an entry that a forced replacement moves while it is opened
 _ASIDE = ".aside-"  # <stage>/.<key>.aside-<uuid>.zarr: an entry being replaced (non-Linux path)
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
+#: Images (uint8, 3+ axes): natural frames compress little (zstd-3 1.31x, lz4 1.17x) and every
+#: stage reads them, so the fast codec (write 10.5 -> 3.7 ms, read 1.5 -> 0.8 ms per 640x360 frame)
+_IMAGE_COMPRESSOR = BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
+
+
+def _compressor(dtype, ndim: int) -> BloscCodec:
+    """The codec of a stored array: lz4 for images (uint8 with 3+ axes), zstd-3 for the rest."""
+    return _IMAGE_COMPRESSOR if np.dtype(dtype) == np.uint8 and ndim >= 3 else _COMPRESSOR
 
 
 _HOST = socket.gethostname().replace("-", "_")
@@ -265,7 +275,7 @@ class EntryWriter:
         fill = np.nan if value.dtype.kind == "f" else 0
         chunk = chunks or _chunks(value.shape, value.dtype)
         arr = self.group.create_array(name, shape=value.shape, dtype=value.dtype, chunks=chunk or None,
-                                      fill_value=fill, compressors=[_COMPRESSOR])
+                                      fill_value=fill, compressors=[_compressor(value.dtype, value.ndim)])
         if value.size:
             arr[...] = value
 
@@ -277,7 +287,7 @@ class EntryWriter:
             rows = _chunks((1 << 30,) + block.shape[1:], block.dtype)[0] if block.ndim > 1 else 1 << 16
             self.group.create_array(name, shape=(0,) + block.shape[1:], dtype=block.dtype,
                                     chunks=(rows,) + tuple(max(1, s) for s in block.shape[1:]), fill_value=fill,
-                                    compressors=[_COMPRESSOR])
+                                    compressors=[_compressor(block.dtype, block.ndim)])
             self._buffers[name] = []
         buffer = self._buffers[name]
         buffer.append(block)

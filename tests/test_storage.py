@@ -140,6 +140,32 @@ def test_streamed_entry_equals_the_array_and_reads_chunk_by_chunk(tmp_path):
     assert entry.group["empty"].shape == (0, 4)
 
 
+def test_images_are_stored_with_lz4_and_the_rest_with_zstd(tmp_path):
+    """Decoded frames (uint8 images, streamed or whole) use the fast codec; flows, masks of two
+    axes and tables keep zstd; every array reads back bit for bit."""
+    cache = StageCache(tmp_path)
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 255, (9, 64, 96, 3), dtype=np.uint8)
+    flow = rng.normal(0, 2, (8, 64, 96, 2)).astype(np.float16)
+    table = rng.integers(0, 255, (40, 7), dtype=np.uint8)
+    with cache.writing("decode", "c" * 64) as out:
+        for frame in frames:
+            out.append("frames", frame[None])
+        out.write("whole", frames)
+        out.write("flow", flow)
+        out.write("table", table)
+    entry = cache.open("decode", "c" * 64, verify=True, full=True)
+
+    def codec(name):
+        blosc = [c for c in entry.group[name].compressors if type(c).__name__ == "BloscCodec"]
+        return blosc[0].cname.value if hasattr(blosc[0].cname, "value") else str(blosc[0].cname)
+
+    assert codec("frames") == "lz4" and codec("whole") == "lz4"
+    assert codec("flow") == "zstd" and codec("table") == "zstd"
+    for name, value in (("frames", frames), ("whole", frames), ("flow", flow), ("table", table)):
+        np.testing.assert_array_equal(entry.array(name), value)
+
+
 def test_a_failing_streamed_write_commits_nothing(tmp_path):
     cache = StageCache(tmp_path)
     with pytest.raises(RuntimeError, match="decoder died"):
