@@ -1,7 +1,8 @@
 """Ablations of the default mesh recovery on synthetic scenes (renderer truth), one setting at a time.
 
 - ``silhouettes``: the same detections fitted with the silhouette term off and at the given
-  weights; prints the median vertex reprojection error and the share under 4 px at the 256-px
+  weights (and, with ``--sides``, the whole stage with masks kept at other sides); prints the
+  median vertex reprojection error and the share under 4 px at the 256-px
   scale, and the seconds of mesh recovery after detection.
 - ``tiles``: small tiles searched every n-th frame; prints the share of scene person-frames
   meshed, identity figures and the seconds of the whole stage (silhouettes off).
@@ -34,15 +35,18 @@ def _scene(body, name, fps, frames):
     return scene, render_scene(scene, body.rest_vertices, style="person")
 
 
-def silhouettes(body, names, fps, frames, weights):
+def silhouettes(body, names, fps, frames, weights, sides=()):
     for name in names:
         scene, video = _scene(body, name, fps, frames)
         det = detect_people(video, fps)
         variants = {"off": {"silhouette": {"enabled": False}}}
         variants.update({f"weight {w:g}": {"silhouette": {"weight": w}} for w in weights})
+        # a mask side other than the default: the whole stage, whose detection runs keep the masks at that side
+        variants.update({f"side {s} (own detections)": {"silhouette": {"side": s}} for s in sides})
         for label, settings in variants.items():
             t0 = time.perf_counter()
-            m = recover_meshes(video, fps, MeshRecoveryConfig(**settings), scene.intrinsics, body, detections=det)
+            shared = None if "own detections" in label else det
+            m = recover_meshes(video, fps, MeshRecoveryConfig(**settings), scene.intrinsics, body, detections=shared)
             seconds = time.perf_counter() - t0
             verts, tracked, matches = align_people(m.vertices, m.tracked, scene)
             e = np.concatenate([np.linalg.norm(project(verts[c, tracked[c]], scene.intrinsics)[0]
@@ -74,10 +78,12 @@ def main():
     parser.add_argument("--scenes", nargs="+", default=["1p"], choices=list(SCENES))
     parser.add_argument("--weights", type=float, nargs="+", default=[5.0])
     parser.add_argument("--every", type=int, nargs="+", default=[4, 8, 12])
+    parser.add_argument("--sides", type=int, nargs="*", default=[], help="silhouettes: also the whole stage with "
+                        "masks kept at these sides (its own detection runs keep them)")
     args = parser.parse_args()
     body = load_body_model()
     if args.what == "silhouettes":
-        silhouettes(body, args.scenes, args.fps, args.frames, args.weights)
+        silhouettes(body, args.scenes, args.fps, args.frames, args.weights, args.sides)
     else:
         tiles(body, args.scenes, args.fps, args.frames, args.every)
 
