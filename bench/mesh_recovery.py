@@ -272,13 +272,17 @@ def main():
                              "seeds) and print the means; single 60-frame scenes move a lot with small changes")
     parser.add_argument("--detection", type=json.loads, default={},
                         help='other DetectionConfig fields for the synthetic part, as JSON: \'{"small_tile_every": 16}\'')
+    parser.add_argument("--mesh-settings", type=json.loads, default={},
+                        help='other MeshRecoveryConfig fields for the synthetic part, as JSON: '
+                             '\'{"silhouette": {"weight": 20}}\'')
     args = parser.parse_args()
     body = load_body_model()
     ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))
     report = {}
     from anthrotap.mesh.detect import DetectionConfig
 
-    mesh_config = MeshRecoveryConfig(detection=DetectionConfig(runtime=args.runtime, **args.detection))
+    mesh_config = MeshRecoveryConfig(**{**args.mesh_settings,
+                                        "detection": DetectionConfig(runtime=args.runtime, **args.detection)})
     if "synthetic" in args.part:
         rows = []
         for fps in args.fps:
