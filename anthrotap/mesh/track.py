@@ -43,8 +43,7 @@ class TrackingConfig(BaseModel):
     min_body_confidence: float = Field(0.5, ge=0, le=1, description=(
         "drop tracks whose median confidence of the body landmarks (shoulders to feet, BlazePose 11-28) over "
         "their observed frames is lower: pose-like shapes in bark or foliage (0.30 on the Sports2D clip; people's "
-        "tracks 0.595-0.99 on the renders and the real clip, partly hidden ones included; "
-        "docs/mesh_recovery.md); 0 keeps every track"))
+        "tracks 0.595-0.99 on the renders and the real clip, partly hidden ones included; docs/mesh_recovery.md); 0 keeps every track"))
     min_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below this do not count for matching")
     duplicate_distance: float = Field(0.15, ge=0, description="merge detections closer than this (box diagonals)")
 
