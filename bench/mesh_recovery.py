@@ -181,7 +181,7 @@ def speed(body, repeats: int):
         tracks = timed(f"{label}: tracking", track_people, det, TrackingConfig(min_track_frames=2))
         tracks, _ = timed(f"{label}: crop re-runs", recover_missed, frames, tracks, config, None, pool)
         tracks, _ = timed(f"{label}: re-linking", relink_tracks, frames, tracks)
-        tracks = drop_short_tracks(tracks, 10, TrackingConfig().min_height_px, TrackingConfig().min_body_confidence)
+        tracks = drop_short_tracks(tracks, 10, TrackingConfig().min_height_px)
         tracks, _ = timed(f"{label}: left/right repair", repair_left_right, tracks)
         sil = timed(f"{label}: silhouette masks from the detection runs", person_silhouettes, frames, tracks, None, None,
                     pool)

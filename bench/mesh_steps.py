@@ -27,7 +27,7 @@ config = DetectionConfig(); pool = mask_pool()
 t0 = time.perf_counter(); det = detect_people(frames, fps, config, pool); t_det = time.perf_counter() - t0
 tracks = track_people(det, TrackingConfig(min_track_frames=2))
 t0 = time.perf_counter(); tracks, _ = recover_missed(frames, tracks, config, None, pool); t_crop = time.perf_counter() - t0
-tracks, _ = relink_tracks(frames, tracks); tracks = drop_short_tracks(tracks, 10, TrackingConfig().min_height_px, TrackingConfig().min_body_confidence)
+tracks, _ = relink_tracks(frames, tracks); tracks = drop_short_tracks(tracks, 10, TrackingConfig().min_height_px)
 tracks, _ = repair_left_right(tracks); sil = person_silhouettes(frames, tracks, None, None, pool)
 sel = BLAZEPOSE_TO_FIT
 t0 = time.perf_counter()

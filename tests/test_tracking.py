@@ -169,28 +169,3 @@ def test_tracks_too_small_to_be_people_are_dropped():
     kept = drop_short_tracks(tracks, 10, min_height_px=16)
     assert kept.n_people == 1 and np.array_equal(kept.keypoints[0], person)
     assert drop_short_tracks(tracks, 10).n_people == 2
-
-
-def test_tracks_whose_body_the_model_doubts_are_dropped():
-    """A person-sized track whose shoulder-to-foot landmarks have confidence 0.3 (the pose-like
-    shape in the bark of the real clip's tree scores 0.30) is dropped at the default 0.5 even
-    with a confident face; a partly hidden person (arms 0.9, hands 0.6, hips and legs 0.2:
-    median 0.6) and a confident one stay. Frames where a track was not observed do not count."""
-    from anthrotap.mesh.track import PersonTracks, drop_short_tracks
-
-    T = 12
-    kp = np.stack([np.stack([_person((100 + 150 * i, 200), height=150, seed=i)] * T) for i in range(3)])
-    conf = np.full(kp.shape[:3], 0.95, np.float32)
-    conf[0, :, 11:29] = 0.3  # doubtful body; the face (0-10) stays at 0.95
-    conf[1, :, 11:17], conf[1, :, 17:23], conf[1, :, 23:29] = 0.9, 0.6, 0.2
-    observed = np.ones((3, T), bool)
-    observed[1, :4] = False
-    conf[1, :4] = 0.0  # not observed there (the tracker stores confidence 0): must not pull the median down
-    tracks = PersonTracks(kp.astype(np.float32), conf, np.zeros(kp.shape[:3] + (3,), np.float32), observed,
-                          np.zeros_like(observed))
-    kept = drop_short_tracks(tracks, 8, 16, TrackingConfig().min_body_confidence)
-    assert TrackingConfig().min_body_confidence == 0.5
-    np.testing.assert_array_equal(kept.keypoints, tracks.keypoints[[1, 2]])
-    np.testing.assert_array_equal(kept.observed, observed[[1, 2]])
-    assert drop_short_tracks(tracks, 8, 16, 0.61).n_people == 1  # the hidden person's median is 0.6
-    assert drop_short_tracks(tracks, 8, 16).n_people == 3  # 0: no such check

@@ -216,8 +216,7 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     tracks = track_people(det, config.tracking.model_copy(update={"min_track_frames": 2}))
     tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall, masks)
     tracks, reid_stats = relink_tracks(frames, tracks, config.reid, config.recall.max_gap)
-    tracks = drop_short_tracks(tracks, config.tracking.min_track_frames, config.tracking.min_height_px,
-                               config.tracking.min_body_confidence)
+    tracks = drop_short_tracks(tracks, config.tracking.min_track_frames, config.tracking.min_height_px)
     tracks, orientation_stats = repair_left_right(tracks, config.orientation)
     silhouettes = person_silhouettes(frames, tracks, config.detection, config.silhouette, masks) \
         if config.silhouette.enabled else None

@@ -24,10 +24,6 @@ __all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "
 _BIG = 1e6
 
 
-#: BlazePose landmarks of the body below the head: shoulders, arms, hands, hips, legs, feet (11-28).
-BODY_LANDMARKS = slice(11, 29)
-
-
 class TrackingConfig(BaseModel):
     """Identity tracking stage settings."""
 
@@ -40,10 +36,6 @@ class TrackingConfig(BaseModel):
                                   "counts them after crop re-runs)")
     min_height_px: float = Field(16.0, ge=0, description="drop tracks whose median keypoint box is less tall (px): "
                                  "pose-like specks in foliage or texture, too small to label")
-    min_body_confidence: float = Field(0.5, ge=0, le=1, description=(
-        "drop tracks whose median confidence of the body landmarks (shoulders to feet, BlazePose 11-28) over "
-        "their observed frames is lower: pose-like shapes in bark or foliage (0.30 on the Sports2D clip; people's "
-        "tracks 0.595-0.99 on the renders and the real clip, partly hidden ones included; docs/mesh_recovery.md); 0 keeps every track"))
     min_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below this do not count for matching")
     duplicate_distance: float = Field(0.15, ge=0, description="merge detections closer than this (box diagonals)")
 
@@ -203,12 +195,9 @@ def predicted_boxes(tracks: PersonTracks, min_confidence: float = 0.3) -> np.nda
     return out
 
 
-def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: float = 0.0,
-                      min_body_confidence: float = 0.0) -> PersonTracks:
+def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: float = 0.0) -> PersonTracks:
     """The tracks observed in at least ``min_frames`` frames whose median keypoint-box height
-    (observed frames, keypoints of confidence >= 0.3) is at least ``min_height_px`` and whose
-    median body-landmark confidence (BlazePose 11-28, shoulders to feet, over the observed
-    frames) is at least ``min_body_confidence`` (order kept)."""
+    (observed frames, keypoints of confidence >= 0.3) is at least ``min_height_px`` (order kept)."""
     keep = tracks.observed.sum(1) >= min_frames
     if min_height_px > 0 and tracks.n_people:
         boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
@@ -216,9 +205,5 @@ def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: floa
         with np.errstate(all="ignore"):
             median = np.array([np.nanmedian(h) if np.isfinite(h).any() else 0.0 for h in heights])
         keep &= median >= min_height_px
-    if min_body_confidence > 0 and tracks.n_people:
-        body = np.array([np.median(c[o][:, BODY_LANDMARKS]) if o.any() else 0.0
-                         for c, o in zip(tracks.confidence, tracks.observed)])
-        keep &= body >= min_body_confidence
     return PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep], tracks.observed[keep],
                         tracks.bridged[keep])
