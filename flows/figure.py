@@ -121,6 +121,17 @@ class Axes:
         if ylabel:
             self.c.text(ylabel, x0 - 52, (y0 + y1) / 2, 0.42, vertical=True)
 
+    @classmethod
+    def bar_chart(cls, canvas: Canvas, box: tuple[int, int, int, int], values, labels: list[str], colour,
+                  title: str, xlabel: str, ylabel: str, label_scale: float = 0.34) -> "Axes":
+        """Bars of ``values`` at x = 0..n-1 under ``labels``, from 0 to 5% above the largest;
+        returned for drawing more on it."""
+        ax = cls(canvas, box, (-0.6, max(len(values), 1) - 0.4), (0, max(values, default=0) * 1.05 or 1))
+        ax.frame(title, xlabel, ylabel, xticks=False)
+        ax.bars(values, colour)
+        ax.category_labels(labels, scale=label_scale)
+        return ax
+
     def right_ticks(self, ylim: tuple[float, float], label: str = "") -> "Axes":
         """A twin axis sharing x, with its ticks on the right; returned for drawing on it."""
         twin = Axes(self.c, self.box, self.xlim, ylim)
@@ -188,6 +199,22 @@ class Axes:
                 cv2.circle(target, (int(px), int(py)), max(1, size // 2), colour, -1, cv2.LINE_AA)
         if alpha < 1:
             cv2.addWeighted(target, alpha, self.c.image, 1 - alpha, 0, dst=self.c.image)
+
+    def legend(self, entries: list[tuple[str, tuple, str]], scale: float = 0.34) -> None:
+        """A framed legend in the box's upper right corner: (label, colour, marker) per row,
+        markers as in :meth:`points`."""
+        x1, y0 = self.box[2], self.box[1]
+        width = max(cv2.getTextSize(s, FONT, scale, 1)[0][0] for s, _, _ in entries) + 36
+        cv2.rectangle(self.c.image, (x1 - 6 - width, y0 + 6), (x1 - 6, y0 + 14 + 17 * len(entries)), (200, 200, 200), 1)
+        for i, (label, colour, marker) in enumerate(entries):
+            x, y = x1 - width + 7, y0 + 19 + 17 * i
+            if marker == "*":
+                cv2.fillPoly(self.c.image, [star(x, y, 8)], colour, cv2.LINE_AA)
+            elif marker == "s":
+                cv2.rectangle(self.c.image, (x - 4, y - 4), (x + 4, y + 4), colour, -1)
+            else:
+                cv2.circle(self.c.image, (x, y), 3, colour, -1, cv2.LINE_AA)
+            self.c.text(label, x + 12, y, scale, valign="center")
 
     def annotate(self, s: str, x: float, y: float, dx: int = 5, dy: int = -5, scale: float = 0.34) -> None:
         X, Y = self.px(x, y)

@@ -1,7 +1,6 @@
 """Run reports: the per-video table row and markdown (with an overlay still), the dataset summary."""
 
 import base64
-import functools
 import json
 from pathlib import Path
 
@@ -109,35 +108,24 @@ def summary_figure_png(summary: dict) -> bytes:
     lengths, labelled points and kept share per video, and complexity against diversity with this
     run beside the paper's datasets. Drawn with OpenCV (:mod:`flows.figure`): a filter-only
     re-run draws it again, and matplotlib took 0.6 s of such a run for this figure."""
-    from .figure import Axes, Canvas, star
+    from .figure import Axes, Canvas
 
     rows = summary["videos"]
     canvas = Canvas(990, 720)
     left, right, top, bottom = (75, 430), (570, 925), (40, 282), (385, 627)
 
     hist = summary["people_per_frame_histogram"]
-    ax = Axes(canvas, (left[0], top[0], left[1], top[1]), (-0.6, max(len(hist), 1) - 0.4),
-              (0, max(hist, default=0) * 1.05 or 1))
-    ax.frame("people per frame", "people with a mesh", "frames", xticks=False)
-    ax.bars(hist, (76, 114, 176))
-    ax.category_labels([str(i) for i in range(len(hist))])
+    Axes.bar_chart(canvas, (left[0], top[0], left[1], top[1]), hist, [str(i) for i in range(len(hist))],
+                   (76, 114, 176), "people per frame", "people with a mesh", "frames")
 
-    lengths = summary["track_length_histogram"]
-    counts = lengths["counts"]
-    edges = lengths["bins"]
+    edges = summary["track_length_histogram"]["bins"]
     labels = [f"{a}-{b - 1}" if b < 1 << 29 else f">={a}" for a, b in zip(edges[:-1], edges[1:])]
-    ax = Axes(canvas, (right[0], top[0], right[1], top[1]), (-0.6, max(len(counts), 1) - 0.4),
-              (0, max(counts, default=0) * 1.05 or 1))
-    ax.frame("exported tracks by labelled-visible frames", "frames", "tracks", xticks=False)
-    ax.bars(counts, (85, 168, 104))
-    ax.category_labels(labels, scale=0.32)
+    Axes.bar_chart(canvas, (right[0], top[0], right[1], top[1]), summary["track_length_histogram"]["counts"], labels,
+                   (85, 168, 104), "exported tracks by labelled-visible frames", "frames", "tracks", label_scale=0.32)
 
-    points = [r["labelled_points"] for r in rows]
-    ax = Axes(canvas, (left[0], bottom[0], left[1], bottom[1]), (-0.6, max(len(rows), 1) - 0.4),
-              (0, max(points, default=0) * 1.05 or 1))
-    ax.frame("labelled points and kept share per video", "", "labelled points", xticks=False)
-    ax.bars(points, (129, 114, 178))
-    ax.category_labels([r["name"][-18:] for r in rows], scale=0.3)
+    ax = Axes.bar_chart(canvas, (left[0], bottom[0], left[1], bottom[1]), [r["labelled_points"] for r in rows],
+                        [r["name"][-18:] for r in rows], (129, 114, 178), "labelled points and kept share per video",
+                        "", "labelled points", label_scale=0.3)
     share = ax.right_ticks((0, 1), "kept share")
     share.points(np.arange(len(rows)), [r["tracks_kept"] / r["tracks"] if r["tracks"] else 0.0 for r in rows],
                  (196, 78, 82), size=7, join=True)
@@ -158,25 +146,17 @@ def summary_figure_png(summary: dict) -> bytes:
     sc.points(comp, div, orange, size=6, alpha=0.6)
     if np.isfinite(summary["complexity"]) and np.isfinite(summary["diversity"]):
         sc.points(summary["complexity"], summary["diversity"], orange, marker="*", size=11)
-    x1, y0 = right[1], bottom[0]  # legend, upper right
-    cv2.rectangle(canvas.image, (x1 - 140, y0 + 6), (x1 - 6, y0 + 48), (200, 200, 200), 1)
-    cv2.circle(canvas.image, (x1 - 127, y0 + 19), 3, orange, -1, cv2.LINE_AA)
-    canvas.text("videos of this run", x1 - 115, y0 + 19, 0.34, valign="center")
-    cv2.fillPoly(canvas.image, [star(x1 - 127, y0 + 36, 8)], orange, cv2.LINE_AA)
-    canvas.text("this run", x1 - 115, y0 + 36, 0.34, valign="center")
+    sc.legend([("videos of this run", orange, "o"), ("this run", orange, "*")])
     return canvas.png()
 
 
-@functools.lru_cache(maxsize=1)
 def _figure_code_digest() -> str:
-    """SHA-256 of the code that draws the figure (this module, :mod:`flows.figure`) and of the
-    OpenCV version that renders its text, so that a figure drawn by other code is drawn again."""
-    import hashlib
+    """Fingerprint of the code that draws the figure (:func:`summary_figure_png`, its helpers,
+    :mod:`flows.figure`, the OpenCV and numpy versions), so that a figure drawn by other code is
+    drawn again (computed once per process by :func:`storage.keys.code_fingerprint`)."""
+    from storage.keys import code_fingerprint
 
-    h = hashlib.sha256(cv2.__version__.encode())
-    for module in (Path(__file__), Path(__file__).with_name("figure.py")):
-        h.update(module.read_bytes())
-    return h.hexdigest()
+    return code_fingerprint(__name__, "summary_figure_png", ("flows",))["digest"]
 
 
 def _figure_inputs_digest(summary: dict) -> str:
