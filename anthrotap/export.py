@@ -233,41 +233,69 @@ def _stamp(radius: int, filled: bool) -> np.ndarray:
     return offsets
 
 
+class OverlayPainter:
+    """Draws one video's track trails frame by frame: filled dots where visible, rings where
+    occluded, the last ``trail`` steps as anti-aliased lines. Everything that does not depend on
+    the frame (rounded positions, which segments are drawn, tracks grouped by colour) is worked
+    out once per video here, not once per frame.
+
+    tracks : (N, T, 2) xy pixels (NaN skipped); visible : (N, T) bool; colours : (N, 3) uint8.
+    ``paint(frame, t)`` -> (H, W, 3) uint8, the frame drawn on (a copy); trails of one colour
+    are one OpenCV call, later tracks on top. ``paint(frame, t, bgr=True)`` returns it in BGR
+    order, as OpenCV's video writer takes it (the conversion is the copy).
+    """
+
+    def __init__(self, tracks, visible, colours, trail: int = 8):
+        tracks = np.asarray(tracks, np.float64)
+        visible = np.asarray(visible, bool)
+        colours = np.asarray(colours, np.uint8)
+        finite = np.isfinite(tracks).all(-1)  # (N, T)
+        self._centre = np.where(finite[..., None], np.round(np.where(finite[..., None], tracks, 0)), 0).astype(np.int64)
+        self._finite, self._visible, self._colours, self._trail = finite, visible, colours, int(trail)
+        drawn = visible & finite
+        seg_ok = drawn[:, :-1] & drawn[:, 1:]  # (N, T-1): segment t -> t+1 drawn
+        packed = colours.astype(np.int64) @ np.array([1 << 16, 1 << 8, 1])  # one integer per colour
+        keys, group = np.unique(packed, return_inverse=True)
+        # per colour (in ascending packed order): its tracks (ascending), their segments' ends
+        self._groups = []
+        for g, key in enumerate(keys):
+            who = np.flatnonzero(group.reshape(-1) == g)
+            ends = np.stack([self._centre[who, :-1], self._centre[who, 1:]], 2).astype(np.int32)  # (n, T-1, 2, 2)
+            self._groups.append(((int(key >> 16), int(key >> 8 & 255), int(key & 255)), seg_ok[who], ends))
+
+    def paint(self, frame, t: int, bgr: bool = False) -> np.ndarray:
+        out = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR) if bgr else frame.copy()
+        colours = self._colours[:, ::-1] if bgr else self._colours
+        H, W = out.shape[:2]
+        radius = max(1, round(max(frame.shape[:2]) / 320))
+        t0 = max(0, t - self._trail)
+        if t > t0:
+            for colour, ok, ends in self._groups:
+                window = ok[:, t0:t]
+                if window.any():  # segments in (track, step) order, as one polylines call
+                    cv2.polylines(out, ends[:, t0:t][window], False, colour[::-1] if bgr else colour, 1, cv2.LINE_AA)
+        ok = self._finite[:, t]
+        for filled in (False, True):  # dots over rings
+            who = np.flatnonzero(ok & (self._visible[:, t] == filled))
+            if not len(who):
+                continue
+            offsets = _stamp(radius, filled)
+            centre = self._centre[who, t]  # (n, 2)
+            x, y = centre[:, :1] + offsets[:, 0], centre[:, 1:] + offsets[:, 1]  # (n, S) each
+            inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+            # point-major pixel order, so each point's colour repeats over its own pixels
+            out.reshape(-1, 3)[(y * W + x)[inside]] = np.repeat(colours[who], inside.sum(1), axis=0)
+        return out
+
+
 def draw_overlay(frame, tracks, visible, t: int, colours, trail: int = 8) -> np.ndarray:
-    """Draw track trails up to frame ``t``: filled dots where visible, rings where occluded.
+    """Draw track trails up to frame ``t``: filled dots where visible, rings where occluded (one
+    frame of :class:`OverlayPainter`).
 
     frame : (H, W, 3) uint8 RGB; tracks : (N, T, 2); visible : (N, T) bool (NaN positions skipped);
-    colours : (N, 3) uint8. Trails of one colour are drawn in one OpenCV call; the dots are
-    stamped into the image with array indexing (no per-point call), later tracks on top.
+    colours : (N, 3) uint8.
     """
-    out = frame.copy()
-    H, W = out.shape[:2]
-    radius = max(1, round(max(frame.shape[:2]) / 320))
-    t0 = max(0, t - trail)
-    seg_a, seg_b = tracks[:, t0:t], tracks[:, t0 + 1:t + 1]  # (N, S, 2)
-    seg_ok = visible[:, t0:t] & visible[:, t0 + 1:t + 1] & np.isfinite(seg_a).all(-1) & np.isfinite(seg_b).all(-1)
-    if seg_ok.any():
-        n, s = np.nonzero(seg_ok)
-        packed = colours.astype(np.int64) @ np.array([1 << 16, 1 << 8, 1])  # one integer per colour
-        keys, group, counts = np.unique(packed[n], return_inverse=True, return_counts=True)
-        order = np.argsort(group.reshape(-1), kind="stable")  # segments grouped by colour
-        lines = np.stack([seg_a[n[order], s[order]], seg_b[n[order], s[order]]], 1).round().astype(np.int32)  # (L, 2, 2)
-        for key, stop, count in zip(keys, np.cumsum(counts), counts):
-            colour = (int(key >> 16), int(key >> 8 & 255), int(key & 255))
-            cv2.polylines(out, lines[stop - count:stop], False, colour, 1, cv2.LINE_AA)
-    point = tracks[:, t]
-    ok = np.isfinite(point).all(-1)
-    for filled in (False, True):  # dots over rings
-        who = np.flatnonzero(ok & (visible[:, t] == filled))
-        if not len(who):
-            continue
-        offsets = _stamp(radius, filled)
-        centre = np.round(point[who]).astype(np.int64)  # (n, 2)
-        x, y = centre[:, :1] + offsets[:, 0], centre[:, 1:] + offsets[:, 1]  # (n, S) each
-        inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
-        # point-major pixel order, so each point's colour repeats over its own pixels
-        out.reshape(-1, 3)[(y * W + x)[inside]] = np.repeat(colours[who], inside.sum(1), axis=0)
-    return out
+    return OverlayPainter(tracks, visible, colours, trail).paint(frame, t)
 
 
 def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: int = 300, trail: int = 8,
@@ -286,8 +314,9 @@ def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: i
         pick = np.sort(np.random.default_rng(seed).choice(N, max_tracks, replace=False))
         tracks, visible = tracks[pick], visible[pick]
     colours = _colours(OVERLAY_PALETTE)[np.arange(len(tracks)) % OVERLAY_PALETTE]  # few colours: one draw call each
-    overlay = (draw_overlay(frames[t], tracks, visible, t, colours, trail) for t in range(dims["T"]))
-    return _write_frames(path, overlay, (dims["W"], dims["H"]), fps)
+    painter = OverlayPainter(tracks, visible, colours, trail)
+    overlay = (painter.paint(frame, t, bgr=True) for t, frame in enumerate(_read_ahead(frames)))
+    return _write_frames(path, overlay, (dims["W"], dims["H"]), fps, bgr=True)
 
 
 def draw_mesh_points(frame, points, person, colours, alpha: float = 0.5) -> np.ndarray:
@@ -352,10 +381,50 @@ def write_video(path, frames, fps: float) -> Path:
     return _write_frames(path, iter(frames), (frames.shape[2], frames.shape[1]), fps)
 
 
-def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
-    """Stream RGB frames into ``path`` (written under a temporary name, then renamed). The frames
-    are produced (read, drawn) in this thread while a second one encodes them (OpenCV releases
-    the GIL), at most a few frames apart."""
+def _read_ahead(frames, depth: int = 8):
+    """Yield ``frames[0], frames[1], ...`` read by a second thread up to ``depth`` frames ahead
+    (a cached video's chunks are decompressed while this thread draws on the previous frames);
+    an error reading a frame is raised here, at that frame."""
+    import queue
+    import threading
+
+    pending: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def read():
+        try:
+            for t in range(len(frames)):
+                if stop.is_set():
+                    return
+                pending.put((True, frames[t]))
+        except Exception as exc:  # noqa: BLE001 - re-raised in the consuming thread
+            pending.put((False, exc))
+            return
+        pending.put((True, None))
+
+    worker = threading.Thread(target=read, name="anthrotap-read", daemon=True)
+    worker.start()
+    try:
+        while True:
+            ok, item = pending.get()
+            if not ok:
+                raise item
+            if item is None:
+                return
+            yield item
+    finally:
+        stop.set()
+        while worker.is_alive():  # let a reader blocked on a full queue finish
+            try:
+                pending.get(timeout=0.05)
+            except queue.Empty:
+                pass
+
+
+def _write_frames(path, frames, size_wh: tuple[int, int], fps: float, bgr: bool = False) -> Path:
+    """Stream RGB frames (BGR with ``bgr``) into ``path`` (written under a temporary name, then
+    renamed). The frames are produced (read, drawn) in this thread while a second one encodes
+    them (OpenCV releases the GIL), at most a few frames apart."""
     import queue
     import threading
 
@@ -370,7 +439,7 @@ def _write_frames(path, frames, size_wh: tuple[int, int], fps: float) -> Path:
             while (frame := pending.get()) is not None:
                 if not failed:
                     try:
-                        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                        writer.write(frame if bgr else cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
                     except Exception as exc:  # noqa: BLE001 - re-raised in the producing thread
                         failed.append(exc)
 

@@ -98,15 +98,34 @@ def _file_stats(group_dir: Path, files) -> dict[str, list[int]]:
     return stats
 
 
+def _walk_stats(group_dir: Path) -> dict[str, list[int]]:
+    """[size, mtime_ns] of every regular file under ``group_dir`` (relative POSIX paths), less
+    the group's own ``zarr.json``: one ``scandir`` pass, one ``stat`` per file (a pathlib
+    ``rglob`` and a second ``stat`` took 4x as long on a 40-chunk entry)."""
+    found: dict[str, list[int]] = {}
+    todo = [("", os.fspath(group_dir))]
+    while todo:
+        prefix, folder = todo.pop()
+        with os.scandir(folder) as listing:
+            for item in listing:
+                rel = prefix + item.name
+                if item.is_dir(follow_symlinks=False):
+                    todo.append((rel + "/", item.path))
+                elif item.is_file(follow_symlinks=False):
+                    st = item.stat(follow_symlinks=False)
+                    found[rel] = [st.st_size, st.st_mtime_ns]
+    found.pop("zarr.json", None)
+    return found
+
+
 def _stats_match(group_dir: Path, stats: dict, files: dict) -> bool:
+    """Whether the entry's files are exactly those of the commit, with the sizes and modification
+    times recorded then (anything else, e.g. a symlink or a file gone, means a full check)."""
     if not stats or set(stats) != set(files):
         return False
-    present = {f.relative_to(group_dir).as_posix() for f in group_dir.rglob("*") if f.is_file()} - {"zarr.json"}
-    if present != set(stats):
-        return False
     try:
-        return _file_stats(group_dir, stats) == {rel: list(v) for rel, v in stats.items()}
-    except FileNotFoundError:
+        return _walk_stats(group_dir) == {rel: list(v) for rel, v in stats.items()}
+    except FileNotFoundError:  # moved away meanwhile
         return False
 
 

@@ -145,3 +145,38 @@ def test_an_encoder_failure_leaves_no_overlay_file(tmp_path):
     with pytest.raises(RuntimeError, match="decode failed"):
         _write_frames(tmp_path / "bad.mp4", frames_that_fail(), (48, 32), 10.0)
     assert not (tmp_path / "bad.mp4").exists() and not list(tmp_path.glob("*bad*"))
+
+
+def test_overlay_painter_bgr_is_the_rgb_drawing_channel_swapped():
+    from anthrotap.export import OverlayPainter, _colours
+
+    rng = np.random.default_rng(3)
+    tracks = np.cumsum(rng.normal(0, 3, (40, 12, 2)), 1) + rng.uniform(0, 60, (40, 1, 2))
+    tracks[rng.random((40, 12)) < 0.1] = np.nan
+    visible = rng.random((40, 12)) < 0.7
+    frame = rng.integers(0, 255, (64, 72, 3), dtype=np.uint8)
+    painter = OverlayPainter(tracks, visible, _colours(24)[np.arange(40) % 24])
+    for t in (0, 5, 11):
+        rgb = painter.paint(frame, t)
+        assert np.array_equal(painter.paint(frame, t, bgr=True), rgb[..., ::-1])
+        assert (rgb != frame).any()
+
+
+def test_frames_read_ahead_arrive_in_order_and_a_read_error_surfaces_at_its_frame():
+    from anthrotap.export import _read_ahead
+
+    class Frames:
+        def __len__(self):
+            return 30
+
+        def __getitem__(self, t):
+            if t == 17:
+                raise OSError("chunk 17 unreadable")
+            return np.full((2, 2, 3), t, np.uint8)
+
+    got = []
+    with pytest.raises(OSError, match="chunk 17"):
+        for frame in _read_ahead(Frames(), depth=4):
+            got.append(int(frame[0, 0, 0]))
+    assert got == list(range(17))
+    assert [int(f[0, 0, 0]) for f in _read_ahead(np.arange(5, dtype=np.uint8).reshape(5, 1, 1, 1) * np.ones((1, 2, 2, 3), np.uint8))] == [0, 1, 2, 3, 4]

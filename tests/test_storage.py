@@ -60,6 +60,27 @@ def test_tampered_and_truncated_entries_are_detected_and_dropped(tmp_path):
     assert not cache.verify("s", "b")
 
 
+def test_the_quick_check_trusts_only_untouched_files(tmp_path):
+    """verify=True skips checksums only while the files, sizes and mtimes are the commit's: a
+    same-size rewrite, an extra file or a nested file gone each fall through to the full check."""
+    cache = StageCache(tmp_path)
+    for key in "abc":
+        cache.put("s", key, {"x": np.arange(4000, dtype=np.float32).reshape(4, 1000)})
+    cache.open("s", "a", verify=True)  # untouched: passes
+    chunk = _chunk_files(cache.path("s", "a"), "x")[0]
+    data = bytearray(chunk.read_bytes())
+    data[-1] ^= 0xFF
+    chunk.write_bytes(bytes(data))  # same size, other bytes (a new mtime)
+    with pytest.raises(CorruptEntry, match="checksum"):
+        cache.open("s", "a", verify=True)
+    (cache.path("s", "b") / "x" / "stray.bin").write_bytes(b"\0")
+    with pytest.raises(CorruptEntry, match="extra"):
+        cache.open("s", "b", verify=True)
+    (cache.path("s", "c") / "x" / "zarr.json").unlink()
+    with pytest.raises(CorruptEntry, match="missing"):
+        cache.open("s", "c", verify=True)
+
+
 def test_missing_chunks_read_as_nan_and_fail_verification(tmp_path):
     cache = StageCache(tmp_path)
     cache.put("s", "a", {"x": np.ones((8, 600, 600), np.float32)})  # chunked per frame
