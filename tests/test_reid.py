@@ -116,3 +116,26 @@ def test_a_person_who_leaves_and_returns_keeps_one_track():
     owner = _owner(fixed, truth)
     red_tracks = {p for p in range(2) if (owner[p] == 1).any()}  # colours sorted: green 0, red 1
     assert len(red_tracks) == 1 and (owner[red_tracks.pop()] >= 0).sum() == 24
+
+
+def test_a_lone_observation_of_the_person_behind_moves_to_their_track():
+    # red stands in front, green just behind and beside (boxes overlap); while they overlap the
+    # detector finds one of them per frame and the tracker puts every find on red's track
+    xs = {"red": np.full(T, 200.0), "green": np.full(T, 226.0)}
+    frames, truth = _scene(xs)
+    green_in_a = np.array([21, 23, 25, 28, 31, 34])  # green found instead of red, on red's track
+    red_in_a = np.setdiff1d(np.arange(T), green_in_a)
+    green_in_b = np.array([22, 26, 29, 30, 33, 36, 37, 38, 39])
+    tracks = _tracks([[(red_in_a, truth["red"][red_in_a]), (green_in_a, truth["green"][green_in_a])],
+                      [(green_in_b, truth["green"][green_in_b])]])
+    assert not (tracks.observed[0] & tracks.observed[1])[green_in_a].any()
+    fixed, stats = relink_tracks(frames, tracks, ReidConfig(move_lone_frames=True))
+    owner = _owner(fixed, truth)  # colours sorted: green 0, red 1
+    for p in range(fixed.n_people):
+        seen = owner[p][owner[p] >= 0]
+        assert len(set(seen.tolist())) == 1, f"track {p} holds both people: {owner[p].tolist()}"
+    assert fixed.observed.sum() == tracks.observed.sum() and stats["moved_frames"] == len(green_in_a)
+    # without the move step (the default) the mixed track stays mixed
+    kept, _ = relink_tracks(frames, tracks)
+    assert any(len(set(_owner(kept, truth)[p][_owner(kept, truth)[p] >= 0].tolist())) == 2
+               for p in range(kept.n_people))

@@ -19,6 +19,12 @@ where two people overlap it may follow the wrong one, and a person who leaves an
 4. **Swap frames** inside each contact episode: where two tracks are both observed and each
    frame's appearance matches the other track's better (by ``swap_margin``), the two
    observations change tracks (the cut frame itself may hold either person).
+5. **Move lone frames** (``move_lone_frames``, off by default): where two people overlap so much that the detector finds only one of
+   them per frame, the frame-to-frame tracker puts every find on one track, which then holds
+   both people by turns (and its fit, pulled between two bodies, fails). An observation whose
+   appearance matches another track's better (by ``swap_margin``) moves to that track when the
+   other track is not observed in that frame, is observed within ``lone_window`` frames of it,
+   and its nearest observed box overlaps this one (IoU above ``contact_iou``).
 
 The result has the same fields as the input tracks, ordered by first frame.
 """
@@ -56,6 +62,10 @@ class ReidConfig(BaseModel):
     min_confidence: float = Field(0.5, ge=0, le=1, description="landmarks outlining the torso must be this sure")
     swap_margin: float = Field(0.1, ge=0, description="appearance gain needed to swap two tracks' observations")
     min_torso_px: float = Field(6.0, ge=1, description="torsos smaller than this (px) give no appearance")
+    move_lone_frames: bool = Field(False, description="move a track's observation of someone else to that person's "
+                                                       "track where it is not observed (step 5; not the default: "
+                                                       "see docs/mesh_recovery.md)")
+    lone_window: int = Field(15, ge=1, description="the receiving track must be observed within this many frames")
 
 
 def _polygon_hist(hsv: np.ndarray, points: np.ndarray, thickness: int = 0) -> tuple[np.ndarray, int]:
@@ -171,11 +181,11 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
     -------
     tracks : PersonTracks, ordered by first frame
     stats : {"tracks_in", "tracklets", "links", "tracks_out", "joined_across_tracks" (links between pieces
-        of different input tracks: re-entries joined and swaps undone)}
+        of different input tracks: re-entries joined and swaps undone), "swapped_frames", "moved_frames"}
     """
     config = config or ReidConfig()
     P, T = tracks.observed.shape
-    stats = {"tracks_in": P, "tracklets": P, "links": 0, "tracks_out": P}
+    stats = {"tracks_in": P, "tracklets": P, "links": 0, "tracks_out": P, "swapped_frames": 0, "moved_frames": 0}
     if not config.enabled or P == 0:
         return tracks, stats
     desc = appearance_descriptors(frames, tracks, config)
@@ -261,6 +271,11 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
     stats["joined_across_tracks"] = joined
     out = PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap))
     stats["swapped_frames"] = _swap_contact_frames(out, new_desc, config) if config.cut_at_contacts else 0
+    if config.move_lone_frames:
+        stats["moved_frames"] = _move_lone_frames(out, new_desc, config)
+        if stats["moved_frames"]:
+            out = PersonTracks(out.keypoints, out.confidence, out.world, out.observed,
+                               bridged_frames(out.observed, max_gap))
     return out, stats
 
 
@@ -285,7 +300,49 @@ def _swap_contact_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidCon
                 stay = dist(dp, means[p]) + dist(dq, means[q])
                 swap = dist(dp, means[q]) + dist(dq, means[p])
                 if swap < stay - config.swap_margin:
-                    for arr in (tracks.keypoints, tracks.confidence, tracks.world):
+                    for arr in (tracks.keypoints, tracks.confidence, tracks.world, desc):
                         arr[[p, q], t] = arr[[q, p], t]
                     swapped += 1
     return swapped
+
+
+def _move_lone_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidConfig) -> int:
+    """Move observations that look like another, nearby, unobserved track to it (in place; step 5
+    of the module docstring). desc: (P, T, D) appearance of the tracks' observations. Every
+    decision is taken on the tracks as they came in; returns the number moved."""
+    P, T = tracks.observed.shape
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)  # (P, T, 4)
+    observed = tracks.observed.copy()
+    means = [_mean_desc(desc[p], np.flatnonzero(observed[p])) for p in range(P)]
+    dist = lambda d, m: float(np.sqrt(max(0.0, 1.0 - float(d @ m))))
+    frames_of = [np.flatnonzero(observed[q]) for q in range(P)]
+    moves = {}  # (q, t) -> (distance, p): the best observation for each receiving slot
+    for p in range(P):
+        if means[p] is None:
+            continue
+        for t in frames_of[p]:
+            d = desc[p, t]
+            if not np.isfinite(d).all():
+                continue
+            best, target = dist(d, means[p]) - config.swap_margin, None
+            for q in range(P):
+                if q == p or means[q] is None or observed[q, t] or not len(frames_of[q]):
+                    continue
+                near = frames_of[q][np.argmin(np.abs(frames_of[q] - t))]
+                if abs(int(near) - int(t)) > config.lone_window:
+                    continue
+                if box_iou(boxes[p, t], boxes[q, near]) <= config.contact_iou:
+                    continue
+                dq = dist(d, means[q])
+                if dq < best:
+                    best, target = dq, q
+            if target is not None and ((target, t) not in moves or best < moves[(target, t)][0]):
+                moves[(target, t)] = (best, p)
+    for (q, t), (_, p) in moves.items():
+        for arr in (tracks.keypoints, tracks.confidence, tracks.world):
+            arr[q, t] = arr[p, t]
+        tracks.keypoints[p, t] = np.nan
+        tracks.confidence[p, t] = 0.0
+        tracks.world[p, t] = np.nan
+        tracks.observed[q, t], tracks.observed[p, t] = True, False
+    return len(moves)
