@@ -198,7 +198,8 @@ def test_store_restarted_mid_run(server, short_clip, tmp_path):
         committed = {r["stage"]: r for r in cache.entries() if r["complete"]}  # a marker naming its data
         assert all(cache.verify(s, r["key"], full=True) for s, r in committed.items())
         # nothing downstream of the lost decode entry was committed from fill values
-        assert "mesh_recovery" not in committed or "decode" in committed
+        assert "mesh_recovery" not in committed or "decode" in committed, \
+            f"committed after the restart: {sorted(committed)}; rc {run.returncode}; run's output:\n{text[-4000:]}"
         again = _cli(params, server, env, tmp=tmp_path)
         assert again.returncode == 0 and "FAILED" not in again.err, again.err[-2000:]
         cache = open_cache_at(params.cache_root, env)
