@@ -31,7 +31,10 @@ list are never requested. Verification on a hit compares the store's listing (na
 with the marker: one LIST request; ``full`` downloads and hashes every file.
 
 Entries are built in a local staging folder (``ANTHROTAP_SCRATCH``, default the temp folder), so
-checksums are computed before upload without reading anything back. Store errors of the
+checksums are computed before upload without reading anything back. The store's listing of the
+uploaded folder is checked before the marker and once more after it (a store that restarted empty
+in between would hold a marker naming nothing: the writer withdraws it and raises
+:class:`StoreUnavailable`). Store errors of the
 connection kind are retried for ``ANTHROTAP_STORE_RETRY_S`` seconds (default 30), then raise
 :class:`StoreUnavailable`, which names the store and says that nothing of the entry was
 committed. Endpoint and credentials come from the usual places (``AWS_ENDPOINT_URL``,
@@ -277,7 +280,9 @@ class ObjectStageCache(EntryChecks):
         data = f"{self._entry_dir(stage, key)}/{marker['data']}"
         where = self._url(data)
         if copy and stage in READ_THROUGH and not full:
-            return self._open_copy(stage, key, marker, data, where)
+            # verified: the store must still hold what the copy stands for (a store that lost the
+            # data since the commit would otherwise go on feeding this machine's later stages)
+            return self._open_copy(stage, key, marker, data, where, verify)
         if verify:
             self._verify(data, marker, full, where)
         return _open_committed(stage, key, self._async_fs(), data, marker, where)
@@ -287,17 +292,22 @@ class ObjectStageCache(EntryChecks):
         store_id = hashlib.sha256(self.url.encode()).hexdigest()[:12]
         return scratch_dir() / "readthrough" / store_id / stage / key / marker["data"]
 
-    def _open_copy(self, stage: str, key: str, marker: dict, data: str, where: str) -> CacheEntry:
+    def _open_copy(self, stage: str, key: str, marker: dict, data: str, where: str,
+                   verify: bool = False) -> CacheEntry:
         """The entry read from this machine's copy of its (immutable) data folder: fetched once and
         checked against the marker's checksums, or kept from this machine's own upload. The marker
-        is still read from the store each time, so a deleted or replaced entry is never served."""
+        is still read from the store each time, so a deleted or replaced entry is never served;
+        with ``verify`` the store's listing must also still match the marker (one LIST), so an
+        entry whose data the store lost is not served from the copy either."""
         local = self._copy_dir(stage, key, marker)
         done = local.parent / (local.name + ".complete")
         sizes = marker.get("sizes", {})
         if not (done.is_file() and _sizes_match(local, sizes)):
             done.unlink(missing_ok=True)  # a partial or altered copy is replaced, never reused
             shutil.rmtree(local, ignore_errors=True)
-            self._fetch_copy(data, marker, local, where)
+            self._fetch_copy(data, marker, local, where)  # checks the listing itself
+        elif verify:
+            self._verify(data, marker, False, where)
         os.utime(done if done.is_file() else local, None)  # recently used: not evicted under a reader
         from zarr.storage._fsspec import _make_async
 
@@ -392,6 +402,12 @@ class ObjectStageCache(EntryChecks):
                       "sizes": sizes, "written": time.time(),
                       "attrs_checksum": hashlib.sha256(canonical_json(writer.attrs).encode()).hexdigest()}
             won = self._commit(stage, key, data, data_name, json.dumps(marker).encode(), replace)
+            if won:  # a store that restarted empty between the check and the marker got the marker alone
+                try:
+                    self._check_upload(data, sizes)
+                except StoreUnavailable:
+                    self._withdraw(stage, key, data_name)
+                    raise
             committed = True  # from here on the data folder may be named by the marker: never removed below
             self._retry("finishing", self.fs.rm, intent)
             if won and stage in READ_THROUGH:  # this machine's copy of what it just uploaded
@@ -433,6 +449,16 @@ class ObjectStageCache(EntryChecks):
             raise StoreUnavailable(errno.EIO, f"object store {self.url} does not list {len(lost)} of the {len(sizes)} "
                                               f"files just uploaded to {self._url(data)} (e.g. {lost[:2]}): it lost "
                                               f"them; nothing of this entry was committed, re-run to resume")
+
+    def _withdraw(self, stage: str, key: str, data_name: str) -> None:
+        """Remove the marker of ``stage``/``key`` if it still names ``data_name`` (this writer's)."""
+        try:
+            if self._read_marker(stage, key).get("data") != data_name:
+                return  # another writer's commit stands
+        except (KeyError, CorruptEntry):
+            return
+        self._retry("withdrawing a commit", self.fs.rm, f"{self._entry_dir(stage, key)}/{_MARKER}")
+        self.fs.invalidate_cache(self._entry_dir(stage, key))
 
     def _commit(self, stage: str, key: str, data: str, data_name: str, marker: bytes, replace: bool) -> bool:
         """Commit the marker; False if another writer of the key had committed first."""

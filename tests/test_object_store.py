@@ -222,3 +222,50 @@ def test_a_failure_after_the_commit_leaves_the_committed_entry_whole(bucket, mon
     monkeypatch.undo()
     assert cache.verify("decode", "w" * 64, full=True)
     np.testing.assert_array_equal(cache.open("decode", "w" * 64).array("frames"), _frames(5))
+
+
+def test_data_lost_before_the_marker_lands_leaves_no_committed_entry(bucket, monkeypatch):
+    """The store loses the uploaded data between the upload check and the marker (a store that
+    restarted empty, the marker then written to the new one): the writer must not leave a marker
+    that names nothing, nor keep a local copy that would serve the entry on this machine."""
+    from storage import StoreUnavailable
+
+    cache = open_cache(f"{bucket}/cache")
+    fs, _ = fsspec.url_to_fs(bucket)
+    commit = ObjectStageCache._commit
+
+    def lose_then_commit(self, stage, key, data, *args):
+        fs.rm(data, recursive=True)  # the store forgets the data folder just uploaded
+        fs.invalidate_cache()
+        return commit(self, stage, key, data, *args)
+
+    monkeypatch.setattr(ObjectStageCache, "_commit", lose_then_commit)
+    with pytest.raises(StoreUnavailable, match="lost"):
+        cache.put("decode", "l" * 64, {"frames": _frames(3)}, {"fps": 30.0})
+    monkeypatch.undo()
+    assert not cache.exists("decode", "l" * 64)
+    assert not [r for r in cache.entries() if r["complete"]]
+    with pytest.raises(KeyError):
+        cache.open("decode", "l" * 64)
+    # the same write on a store that keeps its data commits as usual
+    cache.put("decode", "l" * 64, {"frames": _frames(3)}, {"fps": 30.0})
+    np.testing.assert_array_equal(cache.open("decode", "l" * 64, verify=True).array("frames"), _frames(3))
+
+
+def test_a_verified_open_of_a_locally_copied_entry_checks_the_store(bucket, tmp_path, monkeypatch):
+    """A decode entry whose data the store lost after the commit: this machine still holds its
+    copy, but a verified open (what every stage does with its inputs) must say the entry is broken
+    instead of serving the copy, so that nothing downstream is committed from an entry the store
+    no longer has."""
+    monkeypatch.setenv("ANTHROTAP_SCRATCH", str(tmp_path / "scratch"))
+    cache = open_cache(f"{bucket}/cache")
+    cache.put("decode", "v" * 64, {"frames": _frames(4)}, {"fps": 30.0})
+    np.testing.assert_array_equal(cache.open("decode", "v" * 64, verify=True).array("frames"), _frames(4))
+    fs, _ = fsspec.url_to_fs(bucket)
+    data = cache.open("decode", "v" * 64, copy=False).path.split("://", 1)[1]
+    fs.rm(data, recursive=True)
+    fs.invalidate_cache()
+    with pytest.raises(CorruptEntry, match="missing"):
+        cache.open("decode", "v" * 64, verify=True)
+    # an unverified open still reads this machine's checked copy (the marker is still there)
+    np.testing.assert_array_equal(cache.open("decode", "v" * 64).array("frames"), _frames(4))
