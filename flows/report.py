@@ -78,12 +78,14 @@ def dataset_summary(rows: list[dict], failures: list[dict], skipped: list[str], 
     weights = np.array([r["complexity_tracks"] for r in rows], float)
     comp = np.array([r["complexity"] for r in rows], float)
     ok = np.isfinite(comp) & (weights > 0)
+    div = np.array([r["diversity"] for r in rows], float)
+    div = div[np.isfinite(div)]  # videos too short for a diversity have none
     people = np.concatenate([np.asarray(r["people_per_frame"], int) for r in rows]) if rows else np.zeros(0, int)
     stages = sorted({s for r in rows for s in r["seconds"]})
     return {
         "videos_done": len(rows), "failed": failures, "skipped_files": len(skipped),
         "complexity": float(np.average(comp[ok], weights=weights[ok])) if ok.any() else float("nan"),
-        "diversity": float(np.nanmean([r["diversity"] for r in rows])) if rows else float("nan"),
+        "diversity": float(div.mean()) if div.size else float("nan"),
         "people_per_frame_histogram": np.bincount(people).tolist() if people.size else [],
         "tracks": int(sum(r["tracks"] for r in rows)), "tracks_kept": int(sum(r["tracks_kept"] for r in rows)),
         "tracks_exported": int(sum(r["tracks_exported"] for r in rows)),

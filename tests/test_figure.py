@@ -133,3 +133,24 @@ def test_a_figure_drawn_by_other_code_is_drawn_again(tmp_path, monkeypatch):
     again = (png.stat().st_ino, json.loads(side.read_text())["from"])
     assert again[0] != first[0] and again[1] != first[1]
     assert _decode(png.read_bytes()).shape == (720, 990, 3)
+
+
+def test_a_run_of_untrainable_videos_summarises_without_warnings():
+    """Videos too short for any diversity (NaN each): the dataset's diversity is NaN, and the run's
+    log gets no numpy 'Mean of empty slice' warning."""
+    import warnings
+
+    from flows.report import dataset_summary
+
+    row = {"name": "short", "complexity_tracks": 0, "complexity": float("nan"), "diversity": float("nan"),
+           "people_per_frame": [1, 2, 2], "seconds": {"decode": 0.1}, "tracks": 10, "tracks_kept": 0,
+           "tracks_exported": 0, "labelled_points": 0,
+           "track_length_histogram": {"bins": [4, 8], "counts": [0]}, "trainable": False,
+           "not_trainable_reason": "3 frames < 95", "cache_hit": {"decode": False}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        summary = dataset_summary([row, dict(row, name="short2")], [], [], 1.0)
+    assert math.isnan(summary["diversity"]) and math.isnan(summary["complexity"])
+    assert summary["people_per_frame_histogram"] == [0, 2, 4] and len(summary["not_trainable"]) == 2
+    mixed = dataset_summary([row, dict(row, name="long", diversity=0.2)], [], [], 1.0)
+    assert mixed["diversity"] == pytest.approx(0.2)  # the mean of the videos that have one
