@@ -159,6 +159,11 @@ def _contact_cuts(tracks: PersonTracks, contact_iou: float) -> list[list[int]]:
     return [sorted(c) for c in cuts]
 
 
+def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Bhattacharyya distance of two descriptors (square roots of normalised histograms)."""
+    return float(np.sqrt(max(0.0, 1.0 - float(a @ b))))
+
+
 def _mean_desc(desc: np.ndarray, frames: np.ndarray) -> np.ndarray | None:
     ok = frames[np.isfinite(desc[frames]).all(-1)]
     if not len(ok):
@@ -219,7 +224,7 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
                 continue
             gap = b[0] - a[-1]
             if ends[i] is not None and starts[j] is not None:
-                appearance = float(np.sqrt(max(0.0, 1.0 - float(ends[i] @ starts[j]))))
+                appearance = _distance(ends[i], starts[j])
             else:
                 appearance = 0.5  # unknown: only motion can justify the link
             # motion counts up to the re-entry cost: a person may come back anywhere
@@ -285,7 +290,6 @@ def _swap_contact_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidCon
     P = tracks.n_people
     boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
     means = [_mean_desc(desc[p], np.flatnonzero(tracks.observed[p])) for p in range(P)]
-    dist = lambda d, m: float(np.sqrt(max(0.0, 1.0 - float(d @ m))))
     swapped = 0
     for p in range(P):
         for q in range(p + 1, P):
@@ -297,8 +301,8 @@ def _swap_contact_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidCon
                 dp, dq = desc[p, t], desc[q, t]
                 if not (np.isfinite(dp).all() and np.isfinite(dq).all()):
                     continue
-                stay = dist(dp, means[p]) + dist(dq, means[q])
-                swap = dist(dp, means[q]) + dist(dq, means[p])
+                stay = _distance(dp, means[p]) + _distance(dq, means[q])
+                swap = _distance(dp, means[q]) + _distance(dq, means[p])
                 if swap < stay - config.swap_margin:
                     for arr in (tracks.keypoints, tracks.confidence, tracks.world, desc):
                         arr[[p, q], t] = arr[[q, p], t]
@@ -310,12 +314,10 @@ def _move_lone_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidConfig
     """Move observations that look like another, nearby, unobserved track to it (in place; step 5
     of the module docstring). desc: (P, T, D) appearance of the tracks' observations. Every
     decision is taken on the tracks as they came in; returns the number moved."""
-    P, T = tracks.observed.shape
+    P = tracks.n_people
     boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)  # (P, T, 4)
-    observed = tracks.observed.copy()
-    means = [_mean_desc(desc[p], np.flatnonzero(observed[p])) for p in range(P)]
-    dist = lambda d, m: float(np.sqrt(max(0.0, 1.0 - float(d @ m))))
-    frames_of = [np.flatnonzero(observed[q]) for q in range(P)]
+    frames_of = [np.flatnonzero(tracks.observed[p]) for p in range(P)]
+    means = [_mean_desc(desc[p], frames_of[p]) for p in range(P)]  # None: no appearance (or no frames)
     moves = {}  # (q, t) -> (distance, p): the best observation for each receiving slot
     for p in range(P):
         if means[p] is None:
@@ -324,16 +326,16 @@ def _move_lone_frames(tracks: PersonTracks, desc: np.ndarray, config: ReidConfig
             d = desc[p, t]
             if not np.isfinite(d).all():
                 continue
-            best, target = dist(d, means[p]) - config.swap_margin, None
+            best, target = _distance(d, means[p]) - config.swap_margin, None
             for q in range(P):
-                if q == p or means[q] is None or observed[q, t] or not len(frames_of[q]):
+                if q == p or means[q] is None or tracks.observed[q, t]:
                     continue
                 near = frames_of[q][np.argmin(np.abs(frames_of[q] - t))]
                 if abs(int(near) - int(t)) > config.lone_window:
                     continue
                 if box_iou(boxes[p, t], boxes[q, near]) <= config.contact_iou:
                     continue
-                dq = dist(d, means[q])
+                dq = _distance(d, means[q])
                 if dq < best:
                     best, target = dq, q
             if target is not None and ((target, t) not in moves or best < moves[(target, t)][0]):
