@@ -9,7 +9,7 @@ Inputs: the real Sports2D clip looped (ping-pong) to length (2 people, re-enteri
 rendered 3-person scene in the detector-friendly "person" style. Prints wall time (without the
 server start) and each stage's share; flow runs beside mesh recovery as in a dataset run.
 
-    .venv/bin/python bench/cold.py [--frames 300] [--repeats 1]
+    .venv/bin/python bench/cold.py [--frames 300] [--repeats 1] [--concurrency N]
 """
 
 import argparse
@@ -47,6 +47,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--concurrency", type=int, default=None,
+                        help="AnnotateParameters.concurrency (default: the parameter's default; 1 runs the flow "
+                        "after mesh recovery instead of beside it)")
     args = parser.parse_args()
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
@@ -61,7 +64,8 @@ def main():
             runs = []
             for r in range(args.repeats):
                 params = AnnotateParameters(inputs=[str(clip)], output_root=str(work / f"out{r}"),
-                                            cache_root=str(work / f"cache-{clip.stem}-{r}"))
+                                            cache_root=str(work / f"cache-{clip.stem}-{r}"),
+                                            **({"concurrency": args.concurrency} if args.concurrency else {}))
                 start = time.perf_counter()
                 summary = annotate(params)
                 runs.append((time.perf_counter() - start, summary["videos"][0]))

@@ -7,7 +7,8 @@ import torch
 from anthrotap.mesh.keypoints import KeypointModel
 from anthrotap.camera import project
 from anthrotap.mesh.fit import FitConfig, fit_people
-from anthrotap.mesh.landmarks import BLAZEPOSE_NAMES, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP, COCO_NAMES, FIT_NAMES
+from anthrotap.mesh.landmarks import (BLAZEPOSE_NAMES, BLAZEPOSE_OFFSETS_M, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP,
+                                      COCO_NAMES, FIT_NAMES)
 from anthrotap.synth import SceneConfig, generate_scene
 
 
@@ -87,6 +88,70 @@ def test_rows_sharing_shapes_match_the_full_mesh(body, keypoint_model, rng):
     np.testing.assert_allclose(got, reference, atol=5e-5)  # metres
 
 
+def test_keypoint_offsets_ride_rigidly_on_their_bones(body, keypoint_model, rng):
+    """An offset keypoint is the plain one moved by its offset: at rest by the offset itself (in
+    camera axes), in any pose by a vector of the same length (it turns with its bone), in the
+    pruned chain as in the full one; keypoints without an offset do not move."""
+    from anthrotap.body import ANNY_TO_CAMERA
+    from anthrotap.mesh.fit import POSE_STD
+
+    offsets = {"left_hip": (0.01, -0.02, 0.03), "nose": (0.0, 0.015, 0.0)}
+    moved = KeypointModel(body, offsets=offsets)
+    k = [FIT_NAMES.index(n) for n in offsets]
+    others = [i for i in range(len(FIT_NAMES)) if i not in k]
+    o = np.array(list(offsets.values()), np.float32)
+    phen = torch.from_numpy(rng.uniform(0.1, 0.9, (3, 6)).astype(np.float32))
+
+    def both(model_a, model_b, pose, orient, transl=None):
+        out = []
+        for m in (model_a, model_b):
+            c, r = m.shape_coefficients(phen)
+            out.append(m.keypoints(pose, c, r, orient, transl).numpy())
+        return out
+
+    pose = torch.from_numpy((rng.normal(size=(3, body.n_bones, 3)) * 0.5).astype(np.float32))
+    orient = torch.from_numpy(rng.normal(size=(3, 3)).astype(np.float32))
+    plain, shifted = both(keypoint_model, moved, pose, orient)
+    np.testing.assert_array_equal(shifted[:, others], plain[:, others])
+    # the offset turned by its bone's skinning rotation (Anny's own bone transforms), then to camera axes
+    _, rest = keypoint_model.shape_coefficients(phen)
+    transforms = keypoint_model.bone_transforms(pose, rest).numpy()  # (3, J, 4, 4)
+    bone = KeypointModel.offset_bones(body).numpy()[k]
+    R = np.stack([cv2_rodrigues(v) for v in orient.numpy()])
+    expected = np.einsum("bkij,kj->bki", transforms[:, bone, :3, :3], o) @ np.asarray(ANNY_TO_CAMERA).T
+    expected = np.einsum("bij,bkj->bki", R, expected)
+    np.testing.assert_allclose(shifted[:, k] - plain[:, k], expected, atol=2e-6)
+    np.testing.assert_allclose(np.linalg.norm(shifted[:, k] - plain[:, k], axis=-1),
+                               np.broadcast_to(np.linalg.norm(o, axis=-1), (3, 2)), atol=2e-6)  # rigid
+    bones = [body.bone_index(b) for b in POSE_STD]
+    sub = pose[:, bones]
+    rest_pose = torch.zeros_like(pose)
+    rest_pose[:, bones] = sub
+    c, r = moved.shape_coefficients(phen)
+    full = moved.keypoints(rest_pose, c, r, orient).numpy()
+    pruned = KeypointModel(body, active_bones=bones, offsets=offsets)
+    c, r = pruned.shape_coefficients(phen)
+    np.testing.assert_allclose(pruned.keypoints(sub, c, r, orient).numpy(), full, atol=5e-6)
+    with pytest.raises(ValueError, match="no keypoint named"):
+        KeypointModel(body, offsets={"tail": (0, 0, 0)})
+
+
+def cv2_rodrigues(rotvec):
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(rotvec, np.float64))[0]
+
+
+def test_measured_offsets_are_mirror_images_and_small():
+    """The shipped BlazePose offsets (bench/keypoint_offsets.py) tie left to right and stay within
+    a few centimetres."""
+    for name, (x, y, z) in BLAZEPOSE_OFFSETS_M.items():
+        assert max(abs(x), abs(y), abs(z)) < 0.08, name
+        twin = name.replace("left", "#").replace("right", "left").replace("#", "right")
+        if twin != name:
+            assert BLAZEPOSE_OFFSETS_M[twin] == pytest.approx((-x, y, z), abs=1e-4), name
+
+
 def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
     kp = keypoint_model.from_vertices(body.rest_vertices[None])[0]
     names = keypoint_model.names
@@ -95,11 +160,20 @@ def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
     assert kp[names.index("nose"), 1] < kp[names.index("left_ankle"), 1]  # y down
 
 
-@pytest.fixture(scope="module")
-def exact_fit(body, keypoint_model):
+@pytest.fixture(scope="module", params=[False, True], ids=["regressor", "blazepose-offsets"])
+def exact_fit(request, body, keypoint_model):
+    """The fit on exact keypoints: Anny's regressor's (fitted without offsets), or the regressor's
+    moved by the BlazePose offsets (the default fit, whose keypoints are those)."""
     scene = generate_scene(SceneConfig(n_people=2, n_frames=16, seed=2), body)
     P, T = scene.vertices.shape[:2]
-    k3 = np.stack([keypoint_model.from_vertices(scene.vertices[p]) for p in range(P)])
+    if request.param:
+        model = KeypointModel(body, offsets=BLAZEPOSE_OFFSETS_M)
+        c, r = model.shape_coefficients(torch.from_numpy(scene.phenotype))
+        k3 = np.stack([model.keypoints(torch.from_numpy(scene.body_pose[p]), c[p:p + 1], r[p:p + 1],
+                                       torch.from_numpy(scene.global_orient[p]), torch.from_numpy(scene.transl[p])).numpy()
+                       for p in range(P)])
+    else:
+        k3 = np.stack([keypoint_model.from_vertices(scene.vertices[p]) for p in range(P)])
     k2, _ = project(k3, scene.intrinsics)
     world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
     conf = np.ones(k2.shape[:3], np.float32)
@@ -107,7 +181,8 @@ def exact_fit(body, keypoint_model):
     observed[0, 6:9] = False  # a gap: only smoothness fills it
     k2[0, 6:9] = np.nan
     conf[1, 12] = 0.0  # a frame with no confident keypoint is flagged
-    fit = fit_people(k2, conf, world, observed, np.ones((P, T), bool), scene.intrinsics, body, FitConfig())
+    fit = fit_people(k2, conf, world, observed, np.ones((P, T), bool), scene.intrinsics, body,
+                     FitConfig(keypoint_offsets=request.param))
     return scene, fit, observed
 
 
@@ -181,7 +256,7 @@ def test_silhouettes_pull_a_too_narrow_fit_back_onto_the_body(body, keypoint_mod
     sil = _rendered_silhouettes(scene)
 
     def vertex_error(silhouettes):
-        fit = fit_people(k2, conf, world, ones, ones, scene.intrinsics, body, FitConfig(), silhouettes,
+        fit = fit_people(k2, conf, world, ones, ones, scene.intrinsics, body, FitConfig(keypoint_offsets=False), silhouettes,
                          SilhouetteConfig(weight=5.0))
         verts = body.posed_vertices(fit.body_pose[0], fit.phenotype[:1], fit.global_orient[0], fit.transl[0])
         e = np.linalg.norm(project(verts, scene.intrinsics)[0] - project(scene.vertices[0], scene.intrinsics)[0], axis=-1)
@@ -204,8 +279,8 @@ def test_empty_or_broken_silhouettes_do_not_break_the_fit(body, keypoint_model):
     sil.mask[0, 1] = 0.0  # empty
     sil.box[0, 2] = np.nan  # no crop square
     ones = np.ones((1, 6), bool)
-    fit = fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body, FitConfig(),
-                     sil, SilhouetteConfig())
+    fit = fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body,
+                     FitConfig(keypoint_offsets=False), sil, SilhouetteConfig())
     assert np.isfinite(fit.body_pose).all() and np.isfinite(fit.transl).all() and fit.fitted.all()
 
 

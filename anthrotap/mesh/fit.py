@@ -3,6 +3,9 @@
 For every person track p: one phenotype (the paper's beta_p) for the whole track, and per frame
 a body pose, a global orientation and a translation in the camera frame, such that the model's
 regressed keypoints (:class:`~anthrotap.mesh.keypoints.KeypointModel`) agree with the detector.
+By default those keypoints are Anny's COCO regressor moved by the offsets at which BlazePose puts
+its landmarks (``keypoint_offsets``: its hips sit ~2.5 cm higher, its ears further in, its toes
+further forward; measured on renders, ``bench/keypoint_offsets.py``).
 
 Loss, per frame (residuals relative to the person's height in the image, so small and large
 people weigh alike):
@@ -35,7 +38,7 @@ from .._checks import as_array
 from ..body import BodyModel, load_body_model
 from .keypoints import KeypointModel
 from ..camera import Intrinsics
-from .landmarks import FIT_NAMES
+from .landmarks import BLAZEPOSE_OFFSETS_M, FIT_NAMES
 
 __all__ = ["FitConfig", "BodyFit", "fit_people", "POSE_STD"]
 
@@ -72,6 +75,10 @@ class FitConfig(BaseModel):
     min_confidence: float = Field(0.5, ge=0, le=1, description="confident keypoint threshold (counts, residuals)")
     max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")
     batch_people: int = Field(8, ge=1, description="tracks optimised together")
+    keypoint_offsets: bool = Field(True, description="fit the model's keypoints moved to where BlazePose puts its "
+                                   "landmarks on a body (landmarks.BLAZEPOSE_OFFSETS_M, measured on renders by "
+                                   "bench/keypoint_offsets.py); False: Anny's COCO regressor as it is (the default "
+                                   "before 2026-12-17; right for keypoints that follow that regressor)")
 
 
 @dataclass
@@ -153,7 +160,8 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
     observed = as_array(observed, "observed", "P,T", dims={"P": P, "T": T}, dtype=bool)
     span = as_array(span, "span", "P,T", dims={"P": P, "T": T}, dtype=bool) | observed
     active = [body.bone_index(b) for b in POSE_STD]  # the pruned chain: only these bones are posed
-    model = KeypointModel(body, active_bones=active)
+    offsets = BLAZEPOSE_OFFSETS_M if config.keypoint_offsets else None
+    model = KeypointModel(body, active_bones=active, offsets=offsets)
     sil = None
     if silhouettes is not None and silhouettes.ok.any() and (silhouette_config is None or silhouette_config.enabled):
         from .silhouette import SilhouetteConfig

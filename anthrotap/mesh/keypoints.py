@@ -35,9 +35,15 @@ class KeypointModel:
     body : the body model
     names : keypoint names of Anny's COCO regressor, in output order (default
         :data:`anthrotap.mesh.landmarks.FIT_NAMES`)
+    offsets : {name: (x, y, z)} metres in Anny's rest frame, optional: keypoint ``name`` is moved
+        by this offset, carried by the bone with most of its skinning weight
+        (:meth:`offset_bones`), so that it follows the body like the regressed point. Used for
+        where BlazePose puts a landmark against Anny's regressor
+        (:data:`~anthrotap.mesh.landmarks.BLAZEPOSE_OFFSETS_M`). Applies to :meth:`keypoints` and
+        :meth:`points`; :meth:`from_vertices` stays the plain regressor.
     """
 
-    def __init__(self, body: BodyModel, names=FIT_NAMES, weights=None, active_bones=None):
+    def __init__(self, body: BodyModel, names=FIT_NAMES, weights=None, active_bones=None, offsets=None):
         import anny
 
         self.body = body
@@ -61,8 +67,29 @@ class KeypointModel:
         self._regressor_weights = weights
         self._to_camera = torch.tensor(ANNY_TO_CAMERA, dtype=torch.float32)
         self.active_bones = None if active_bones is None else tuple(int(b) for b in active_bones)
+        self._offsets = None
+        if offsets:
+            unknown = sorted(set(offsets) - set(self.names))
+            if unknown:
+                raise ValueError(f"offsets: no keypoint named {unknown}")
+            bones = self._dominant_bones()
+            table = torch.zeros(1, self.n_keypoints, self._n_bones, 4)
+            for name, xyz in offsets.items():
+                k = self.names.index(name)
+                table[0, k, bones[k], :3] = torch.as_tensor(xyz, dtype=torch.float32)
+            self._offsets = table  # added to the coefficients: T_j [o; 0] = the offset posed with bone j
         if self.active_bones is not None:
             self._prune(model)
+
+    def _dominant_bones(self) -> torch.Tensor:
+        """(K,) the bone with most of each keypoint's skinning weight (mean shape)."""
+        weight = torch.zeros(self.n_keypoints, self._n_bones).index_add(1, self._entry_bone, self._entry_weight)
+        return weight.argmax(1)
+
+    @classmethod
+    def offset_bones(cls, body: BodyModel, names=FIT_NAMES) -> torch.Tensor:
+        """(K,) bone index that carries each keypoint's offset (see ``offsets``)."""
+        return cls(body, names)._dominant_bones()
 
     def _prune(self, model) -> None:
         """Index tables of the pruned chain (see the module docstring)."""
@@ -146,6 +173,8 @@ class KeypointModel:
         contrib = self._entry_weight[None, :, :, None] * homogeneous[:, self._entry_vertex][:, None]  # (S, K, M, 4)
         coeffs = torch.zeros(S, self.n_keypoints, self._n_bones, 4, dtype=contrib.dtype)
         coeffs = coeffs.index_add(2, self._entry_bone, contrib)
+        if self._offsets is not None:
+            coeffs = coeffs + self._offsets
         if self.active_bones is None:
             return coeffs, rest["rest_bone_poses"]
         return self._fold(coeffs, rest["rest_bone_poses"])
