@@ -134,6 +134,8 @@ def test_keypoint_offsets_ride_rigidly_on_their_bones(body, keypoint_model, rng)
     np.testing.assert_allclose(pruned.keypoints(sub, c, r, orient).numpy(), full, atol=5e-6)
     with pytest.raises(ValueError, match="no keypoint named"):
         KeypointModel(body, offsets={"tail": (0, 0, 0)})
+    with pytest.raises(ValueError, match="no BlazePose offset for"):
+        FitConfig(keypoint_offsets=["left_hip", "tail"])
 
 
 def cv2_rodrigues(rotvec):
@@ -162,8 +164,8 @@ def test_rest_pose_faces_the_camera_with_coco_sides(body, keypoint_model):
 
 @pytest.fixture(scope="module", params=[False, True], ids=["regressor", "blazepose-offsets"])
 def exact_fit(request, body, keypoint_model):
-    """The fit on exact keypoints: Anny's regressor's (fitted without offsets), or the regressor's
-    moved by the BlazePose offsets (the default fit, whose keypoints are those)."""
+    """The fit on exact keypoints: Anny's regressor's (the default fit), or the regressor's moved by
+    the BlazePose offsets (fitted with those offsets)."""
     scene = generate_scene(SceneConfig(n_people=2, n_frames=16, seed=2), body)
     P, T = scene.vertices.shape[:2]
     if request.param:
@@ -182,7 +184,7 @@ def exact_fit(request, body, keypoint_model):
     k2[0, 6:9] = np.nan
     conf[1, 12] = 0.0  # a frame with no confident keypoint is flagged
     fit = fit_people(k2, conf, world, observed, np.ones((P, T), bool), scene.intrinsics, body,
-                     FitConfig(keypoint_offsets=request.param))
+                     FitConfig(keypoint_offsets=tuple(BLAZEPOSE_OFFSETS_M) if request.param else ()))
     return scene, fit, observed
 
 
@@ -256,7 +258,7 @@ def test_silhouettes_pull_a_too_narrow_fit_back_onto_the_body(body, keypoint_mod
     sil = _rendered_silhouettes(scene)
 
     def vertex_error(silhouettes):
-        fit = fit_people(k2, conf, world, ones, ones, scene.intrinsics, body, FitConfig(keypoint_offsets=False), silhouettes,
+        fit = fit_people(k2, conf, world, ones, ones, scene.intrinsics, body, FitConfig(), silhouettes,
                          SilhouetteConfig(weight=5.0))
         verts = body.posed_vertices(fit.body_pose[0], fit.phenotype[:1], fit.global_orient[0], fit.transl[0])
         e = np.linalg.norm(project(verts, scene.intrinsics)[0] - project(scene.vertices[0], scene.intrinsics)[0], axis=-1)
@@ -280,7 +282,7 @@ def test_empty_or_broken_silhouettes_do_not_break_the_fit(body, keypoint_model):
     sil.box[0, 2] = np.nan  # no crop square
     ones = np.ones((1, 6), bool)
     fit = fit_people(k2, np.ones(k2.shape[:3], np.float32), world, ones, ones, scene.intrinsics, body,
-                     FitConfig(keypoint_offsets=False), sil, SilhouetteConfig())
+                     FitConfig(), sil, SilhouetteConfig())
     assert np.isfinite(fit.body_pose).all() and np.isfinite(fit.transl).all() and fit.fitted.all()
 
 

@@ -3,8 +3,8 @@
 For every person track p: one phenotype (the paper's beta_p) for the whole track, and per frame
 a body pose, a global orientation and a translation in the camera frame, such that the model's
 regressed keypoints (:class:`~anthrotap.mesh.keypoints.KeypointModel`) agree with the detector.
-By default those keypoints are Anny's COCO regressor moved by the offsets at which BlazePose puts
-its landmarks (``keypoint_offsets``: its hips sit ~2.5 cm higher, its ears further in, its toes
+Those keypoints are Anny's COCO regressor's; ``keypoint_offsets`` can move named ones to where
+BlazePose puts its landmarks on a body (its hips sit ~2.5 cm higher, its ears further in, its toes
 further forward; measured on renders, ``bench/keypoint_offsets.py``).
 
 Loss, per frame (residuals relative to the person's height in the image, so small and large
@@ -32,7 +32,7 @@ import numpy as np
 import roma
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .._checks import as_array
 from ..body import BodyModel, load_body_model
@@ -75,10 +75,19 @@ class FitConfig(BaseModel):
     min_confidence: float = Field(0.5, ge=0, le=1, description="confident keypoint threshold (counts, residuals)")
     max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")
     batch_people: int = Field(8, ge=1, description="tracks optimised together")
-    keypoint_offsets: bool = Field(True, description="fit the model's keypoints moved to where BlazePose puts its "
-                                   "landmarks on a body (landmarks.BLAZEPOSE_OFFSETS_M, measured on renders by "
-                                   "bench/keypoint_offsets.py); False: Anny's COCO regressor as it is (the default "
-                                   "before 2026-12-17; right for keypoints that follow that regressor)")
+    keypoint_offsets: tuple[str, ...] = Field(
+        (), description="keypoints fitted where BlazePose puts them on a body rather than where Anny's COCO regressor "
+        "does: each named keypoint moved by its landmarks.BLAZEPOSE_OFFSETS_M offset (measured on renders, "
+        "bench/keypoint_offsets.py). Off by default: all of them helped the renders and cost the real four cameras "
+        "(docs/mesh_recovery.md, '2026-12-17, night')")
+
+    @field_validator("keypoint_offsets")
+    @classmethod
+    def _known_offsets(cls, names):
+        unknown = sorted(set(names) - set(BLAZEPOSE_OFFSETS_M))
+        if unknown:
+            raise ValueError(f"no BlazePose offset for {unknown}; known: {sorted(BLAZEPOSE_OFFSETS_M)}")
+        return tuple(names)
 
 
 @dataclass
@@ -160,7 +169,7 @@ def fit_people(keypoints, confidence, world, observed, span, intrinsics: Intrins
     observed = as_array(observed, "observed", "P,T", dims={"P": P, "T": T}, dtype=bool)
     span = as_array(span, "span", "P,T", dims={"P": P, "T": T}, dtype=bool) | observed
     active = [body.bone_index(b) for b in POSE_STD]  # the pruned chain: only these bones are posed
-    offsets = BLAZEPOSE_OFFSETS_M if config.keypoint_offsets else None
+    offsets = {n: BLAZEPOSE_OFFSETS_M[n] for n in config.keypoint_offsets}
     model = KeypointModel(body, active_bones=active, offsets=offsets)
     sil = None
     if silhouettes is not None and silhouettes.ok.any() and (silhouette_config is None or silhouette_config.enabled):
