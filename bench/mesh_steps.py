@@ -1,5 +1,6 @@
 """Seconds of the default mesh-recovery steps (LiteRT detection, crop re-runs, fitting) on the
-Sports2D clip, 120 frames at 640x360, warm process, one run; prints one JSON line. For an old/new
+Sports2D clip, 120 frames at 640x360, warm process, one run; prints one JSON line, with the number
+and seconds of BlazePose's detector and landmark-model runs within detection. For an old/new
 comparison on one machine, run it alternately with PYTHONPATH set to each checkout (its data/samples
 must exist there) and take medians:
 
@@ -29,7 +30,29 @@ from anthrotap.video import DecodeConfig, read_frames
 ROOT = Path(os.environ.get("PYTHONPATH", "").split(os.pathsep)[0] or Path(__file__).resolve().parent.parent)
 
 
+def _count_model_runs() -> dict:
+    """Count and time BlazePose's two model calls (the detector, the landmark model) from here on."""
+    from anthrotap.mesh import blazepose
+
+    stats = {}
+    for name in ("detect", "landmarks"):
+        original = getattr(blazepose.BlazePose, name)
+        entry = stats[name] = [0, 0.0]
+
+        def timed(self, *args, _original=original, _entry=entry, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return _original(self, *args, **kwargs)
+            finally:
+                _entry[0] += 1
+                _entry[1] += time.perf_counter() - t0
+
+        setattr(blazepose.BlazePose, name, timed)
+    return stats
+
+
 def main() -> None:
+    runs = _count_model_runs()
     frames, fps = read_frames(ROOT / "data/samples/sports2d_demo.mp4", DecodeConfig(max_side=640, max_frames=120))
     K = Intrinsics.default(frames.shape[2], frames.shape[1])
     body = load_body_model()
@@ -37,6 +60,7 @@ def main() -> None:
     t0 = time.perf_counter()
     det = detect_people(frames, fps, config, pool)
     t_det = time.perf_counter() - t0
+    in_detection = {k: list(v) for k, v in runs.items()}
     tracks = track_people(det, TrackingConfig(min_track_frames=2))
     t0 = time.perf_counter()
     tracks, _ = recover_missed(frames, tracks, config, None, pool)
@@ -52,7 +76,8 @@ def main() -> None:
     t_fit = time.perf_counter() - t0
     print(json.dumps({"code": sys.argv[1] if len(sys.argv) > 1 else "", "detection_s": round(t_det, 2),
                       "crops_s": round(t_crop, 2), "fit_s": round(t_fit, 2),
-                      "person_frames": int(tracks.observed.sum())}))
+                      "person_frames": int(tracks.observed.sum()),
+                      "detection_model_runs": {k: {"n": n, "s": round(sec, 2)} for k, (n, sec) in in_detection.items()}}))
 
 
 if __name__ == "__main__":
