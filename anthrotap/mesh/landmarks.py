@@ -45,7 +45,8 @@ BLAZEPOSE_TO_FIT = np.concatenate([BLAZEPOSE_TO_COCO, [BLAZEPOSE_NAMES.index(n) 
 #: and right tied, kept where they lowered the error on 9 other scenes): BlazePose's hips sit 2.5 cm
 #: higher and 1.3 cm further in, its knees and ankles 1.7-1.9 cm higher, its ears 3.3 cm further in,
 #: its foot_index 4.8 cm further forward than the regressor's big toe. On 9 held-out scenes the
-#: median landmark-to-keypoint distance fell from 1.68% to 1.29% of the person's height.
+#: median landmark-to-keypoint distance fell from 1.68% to 1.28% of the person's height. The wrists
+#: have none (the pair did not gain on the selection scenes).
 BLAZEPOSE_OFFSETS_M = {
     "nose": (0.0, 0.0143, 0.0026),
     "left_eye": (-0.0089, 0.016, 0.0001),
@@ -56,8 +57,6 @@ BLAZEPOSE_OFFSETS_M = {
     "right_shoulder": (0.0118, -0.003, -0.0167),
     "left_elbow": (-0.0052, -0.003, 0.011),
     "right_elbow": (0.0052, -0.003, 0.011),
-    "left_wrist": (-0.0076, 0.004, 0.0081),
-    "right_wrist": (0.0076, 0.004, 0.0081),
     "left_hip": (-0.0125, 0.0014, 0.0246),
     "right_hip": (0.0125, 0.0014, 0.0246),
     "left_knee": (-0.013, -0.0057, 0.0166),
