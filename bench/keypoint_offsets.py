@@ -127,7 +127,7 @@ def main() -> None:
         chosen = torch.where(keep[:, None], offsets, zero)
         held_before = errors(obs["held out"], zero, bone)
         held_after = errors(obs["held out"], chosen, bone)
-    print("\n| keypoint | offset (cm, Anny rest frame x, y, z) | select: median before -> after (% height) | kept | "
+    print("\n| keypoint | offset (cm, Anny rest frame: x left, y back, z up) | select: median before -> after (% height) | kept | "
           "held out: before -> after |")
     print("|---|---|---|---|---|")
     hb, ha = medians(held_before, confident["held out"]), medians(held_after, confident["held out"])

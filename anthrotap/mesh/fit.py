@@ -4,8 +4,8 @@ For every person track p: one phenotype (the paper's beta_p) for the whole track
 a body pose, a global orientation and a translation in the camera frame, such that the model's
 regressed keypoints (:class:`~anthrotap.mesh.keypoints.KeypointModel`) agree with the detector.
 Those keypoints are Anny's COCO regressor's; ``keypoint_offsets`` can move named ones to where
-BlazePose puts its landmarks on a body (its hips sit ~2.5 cm higher, its ears further in, its toes
-further forward; measured on renders, ``bench/keypoint_offsets.py``).
+BlazePose puts its landmarks on a body (its hips sit ~2.5 cm higher, its ears further in, its
+foot_index behind the big-toe tip; measured on renders, ``bench/keypoint_offsets.py``).
 
 Loss, per frame (residuals relative to the person's height in the image, so small and large
 people weigh alike):

@@ -35,10 +35,10 @@ class KeypointModel:
     body : the body model
     names : keypoint names of Anny's COCO regressor, in output order (default
         :data:`anthrotap.mesh.landmarks.FIT_NAMES`)
-    offsets : {name: (x, y, z)} metres in Anny's rest frame, optional: keypoint ``name`` is moved
-        by this offset, carried by the bone with most of its skinning weight
-        (:meth:`offset_bones`), so that it follows the body like the regressed point. Used for
-        where BlazePose puts a landmark against Anny's regressor
+    offsets : {name: (x, y, z)} metres in Anny's rest frame (x to the body's left, y backwards, z
+        up), optional: keypoint ``name`` is moved by this offset, carried by the bone with most of
+        its skinning weight (:meth:`offset_bones`), so that it follows the body like the regressed
+        point. Used for where BlazePose puts a landmark against Anny's regressor
         (:data:`~anthrotap.mesh.landmarks.BLAZEPOSE_OFFSETS_M`). Applies to :meth:`keypoints` and
         :meth:`points`; :meth:`from_vertices` stays the plain regressor.
     """
@@ -82,7 +82,8 @@ class KeypointModel:
             self._prune(model)
 
     def _dominant_bones(self) -> torch.Tensor:
-        """(K,) the bone with most of each keypoint's skinning weight (mean shape)."""
+        """(K,) the bone with most of each keypoint's skinning weight (regressor weight x skinning weight;
+        the same for every shape)."""
         weight = torch.zeros(self.n_keypoints, self._n_bones).index_add(1, self._entry_bone, self._entry_weight)
         return weight.argmax(1)
 

@@ -6,8 +6,8 @@ BlazePose (mediapipe) numbers its landmarks 0..32; COCO-17 keypoints are a subse
 
 import numpy as np
 
-__all__ = ["BLAZEPOSE_FLIP", "BLAZEPOSE_OFFSETS_M", "BLAZEPOSE_NAMES", "COCO_NAMES", "BLAZEPOSE_TO_COCO", "COCO_HIPS", "COCO_SHOULDERS", "COCO_FLIP",
-           "FIT_NAMES", "BLAZEPOSE_TO_FIT", "to_coco"]
+__all__ = ["BLAZEPOSE_FLIP", "BLAZEPOSE_OFFSETS_M", "BLAZEPOSE_NAMES", "COCO_NAMES", "BLAZEPOSE_TO_COCO", "COCO_HIPS",
+           "COCO_SHOULDERS", "COCO_FLIP", "FIT_NAMES", "BLAZEPOSE_TO_FIT", "to_coco"]
 
 BLAZEPOSE_NAMES = (
     "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye", "right_eye_outer",
@@ -39,12 +39,12 @@ BLAZEPOSE_TO_FIT = np.concatenate([BLAZEPOSE_TO_COCO, [BLAZEPOSE_NAMES.index(n) 
     "left_heel", "right_heel", "left_foot_index", "right_foot_index")]]).astype(np.int64)
 
 #: Where BlazePose puts each fitted landmark on a body, against Anny's COCO regressor: an offset in
-#: metres in Anny's rest frame (x: the body's left-right axis, z: up), carried by the keypoint's
+#: metres in Anny's rest frame (x: to the body's left, y: backwards, z: up), carried by the keypoint's
 #: main bone (:class:`~anthrotap.mesh.keypoints.KeypointModel`'s ``offsets``). Measured on rendered
 #: bodies by ``bench/keypoint_offsets.py`` (2026-12-17; 1,253 matched detections in 18 scenes, left
 #: and right tied, kept where they lowered the error on 9 other scenes): BlazePose's hips sit 2.5 cm
 #: higher and 1.3 cm further in, its knees and ankles 1.7-1.9 cm higher, its ears 3.3 cm further in,
-#: its foot_index 4.8 cm further forward than the regressor's big toe. On 9 held-out scenes the
+#: its foot_index 4.8 cm behind the regressor's big-toe tip (towards the ball of the foot). On 9 held-out scenes the
 #: median landmark-to-keypoint distance fell from 1.68% to 1.28% of the person's height. The wrists
 #: have none (the pair did not gain on the selection scenes).
 BLAZEPOSE_OFFSETS_M = {
