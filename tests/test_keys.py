@@ -52,6 +52,8 @@ def _candidates(info, value, files: Path):
     """Other valid-looking values of a field (validated by the caller)."""
     ann = info.annotation
     args = typing.get_args(ann)
+    if info.examples:  # a field that says what a valid other value looks like (e.g. names from a table)
+        return [v for v in info.examples if v != value]
     if typing.get_origin(ann) is typing.Literal:
         return [v for v in args if v != value]
     if isinstance(value, bool):

@@ -79,7 +79,7 @@ class FitConfig(BaseModel):
         (), description="keypoints fitted where BlazePose puts them on a body rather than where Anny's COCO regressor "
         "does: each named keypoint moved by its landmarks.BLAZEPOSE_OFFSETS_M offset (measured on renders, "
         "bench/keypoint_offsets.py). Off by default: all of them helped the renders and cost the real four cameras "
-        "(docs/mesh_recovery.md, '2026-12-17, night')")
+        "(docs/mesh_recovery.md, '2026-12-17, night')", examples=[("left_hip", "right_hip"), tuple(BLAZEPOSE_OFFSETS_M)])
 
     @field_validator("keypoint_offsets")
     @classmethod
