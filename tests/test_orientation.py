@@ -72,3 +72,18 @@ def test_swapped_runs_are_put_back(true_tracks, labelling, p, frames):
     np.testing.assert_allclose(np.nan_to_num(repaired.world), np.nan_to_num(true_tracks.world), atol=1e-6)
     off, _ = repair_left_right(swapped, OrientationConfig(enabled=False))
     np.testing.assert_array_equal(off.keypoints, swapped.keypoints)
+
+
+def test_a_limb_never_seen_confidently_repairs_without_warnings(true_tracks):
+    """A track whose arms are never confident (a person cut at the waist, a bad clip) has no typical
+    arm length: the repair skips that term quietly instead of warning into the run log."""
+    import warnings
+
+    unseen = [BLAZEPOSE_NAMES.index(f"{s}_{j}") for s in ("left", "right") for j in ("elbow", "wrist")]
+    tracks = _swap(true_tracks, 0, slice(0, 0), "as_detected")
+    tracks.confidence[:, :, unseen] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        repaired, stats = repair_left_right(tracks)
+    assert sum(stats["relabelled_frames"].values()) == 0
+    np.testing.assert_array_equal(repaired.keypoints, tracks.keypoints)

@@ -130,8 +130,10 @@ def repair_left_right(tracks: PersonTracks, config: OrientationConfig | None = N
         # limb lengths: a labelling that joins a hip to the other side's knee breaks them
         seg_ok = (confs[:, :, _SEGMENTS] >= config.min_confidence).all(-1)  # (S, n, 8)
         length = np.linalg.norm(worlds[:, :, _SEGMENTS[:, 0]] - worlds[:, :, _SEGMENTS[:, 1]], axis=-1) * 100
+        seen = (seg_ok[0] & np.isfinite(length[0])).any(0)  # (8,) segments confidently seen at least once
+        typical = np.full(seen.shape, np.nan)  # (8,) cm, as detected; NaN: never seen, no term
+        typical[seen] = np.nanmedian(np.where(seg_ok[0][:, seen], length[0][:, seen], np.nan), 0)
         with np.errstate(all="ignore"):
-            typical = np.nanmedian(np.where(seg_ok[0], length[0], np.nan), 0)  # (8,) cm, as detected
             off = np.abs(length - np.nan_to_num(typical)[None, None])
             bones = np.where(seg_ok & np.isfinite(typical), off, 0.0).sum(-1) / np.maximum(seg_ok.sum(-1), 1)
         unary = np.full((S, len(frames)), config.prior) + config.weight_bones * bones  # (S, n)
