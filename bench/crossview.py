@@ -125,11 +125,12 @@ def _reprojection_errors(cams, pts, ok, hold: int | None = None):
 
     errs = {}
     views = range(len(cams)) if hold is None else [hold]
+    X_all = triangulate(cams, pts, ok) if hold is None else None  # the same for every view
     for v in views:
         use = ok.copy()
         if hold is not None:
             use[v] = False
-        X = triangulate(cams, pts, use)
+        X = X_all if hold is None else triangulate(cams, pts, use)
         rp = cams[v].project(X)
         e = np.linalg.norm(rp - pts[v], axis=-1)
         errs[v] = np.where(ok[v] & (use.sum(0) >= 2) & np.isfinite(e), e, np.nan)
