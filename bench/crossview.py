@@ -178,6 +178,12 @@ def subject_labels(views: dict, cams, scale256: float, match_px: float, offsets,
 def seed_tracks(views, cams, offsets, min_frames: int = 20) -> dict:
     """One track per view, the combination whose fitted hip centres agree best across views
     (smallest median reprojection error of their all-view triangulation)."""
+    return seed_candidates(views, cams, offsets, 1, min_frames)[0]
+
+
+def seed_candidates(views, cams, offsets, n: int, min_frames: int = 20) -> list[dict]:
+    """The ``n`` track combinations (one track per view) whose fitted hip centres agree best across
+    views, best first (see :func:`seed_tracks`)."""
     import itertools
 
     from anthrotap.mesh.landmarks import FIT_NAMES
@@ -191,15 +197,17 @@ def seed_tracks(views, cams, offsets, min_frames: int = 20) -> dict:
         centre = k[:, :, hips].mean(2)  # (P, T, 2)
         centres.append(centre)
         options.append([p for p in range(len(k)) if np.isfinite(centre[p]).all(-1).sum() >= min_frames] or [0])
-    best, best_err = None, np.inf
+    ranked = []
     for combo in itertools.product(*options):
         pts = np.stack([centres[c][p] for c, p in enumerate(combo)])[:, None]  # (C, 1, T, 2)
         pts, ok = _shift(pts, np.isfinite(pts).all(-1), offsets)
         errs = _reprojection_errors(cams, pts.reshape(C, -1, 2), ok.reshape(C, -1))
         e = np.concatenate(list(errs.values()))
-        if np.isfinite(e).sum() >= min_frames and np.nanmedian(e) < best_err:
-            best, best_err = combo, float(np.nanmedian(e))
-    return {c: [int(p)] for c, p in enumerate(best or [0] * C)}
+        if np.isfinite(e).sum() >= min_frames:
+            ranked.append((float(np.nanmedian(e)), combo))
+    ranked.sort(key=lambda r: r[0])
+    combos = [combo for _, combo in ranked[:n]] or [(0,) * C]
+    return [{c: [int(p)] for c, p in enumerate(combo)} for combo in combos]
 
 
 def _shift(pts, lab, offsets):
@@ -324,6 +332,7 @@ def main() -> None:
     parser.add_argument("--filter-settings", type=json.loads, default={}, help="FilterParams fields as JSON")
     parser.add_argument("--offsets", type=int, nargs=4, help="use these frame offsets instead of finding them "
                         "(a diagnostic: separates the labels' quality from the offset search)")
+    parser.add_argument("--seed-starts", type=int, default=3, help="seed combinations the offset search starts from")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     if args.views:
@@ -344,10 +353,16 @@ def main() -> None:
         offsets, table = list(args.offsets), {}
         seeds = seed_tracks(views, cams, offsets)
     else:
-        seeds = seed_tracks(views, cams, [0] * 4)
-        offsets, table = find_offsets_joint(views, cams, seeds)
-        seeds = seed_tracks(views, cams, offsets)  # again, in sync
-        offsets, table = find_offsets_joint(views, cams, seeds)
+        # From each of the best few seed combinations before sync: offsets, the seeds again in sync,
+        # the offsets again; the run whose offset search ends lowest wins. (From the best one alone, a
+        # view's second track could win before sync and lock the search onto wrong offsets.)
+        runs = []
+        for start in seed_candidates(views, cams, [0] * 4, args.seed_starts):
+            offsets, table = find_offsets_joint(views, cams, start)
+            seeds = seed_tracks(views, cams, offsets)  # again, in sync
+            offsets, table = find_offsets_joint(views, cams, seeds)
+            runs.append((min(table.values()), offsets, table, seeds))
+        _, offsets, table, seeds = min(runs, key=lambda r: r[0])
     pts, lab, chosen = subject_labels(views, cams, scale256, args.match_px, offsets, seeds)
     near = sorted(table.items(), key=lambda kv: kv[1])[:5]
     report = {
