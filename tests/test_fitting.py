@@ -329,3 +329,17 @@ def test_detection_masks_lie_on_the_rendered_body(body):
     scores = [iou_with_truth(full, t) for t in range(6)] + [iou_with_truth(crops, t) for t in range(6)] + \
         [iou_with_truth(tiles, 0)]
     assert min(scores) > 0.8, np.round(scores, 3)  # measured 0.92-0.95; a 10% scale error gives 0.14-0.18
+
+
+def test_pose_smoothing_follows_the_frame_rate_only_when_asked():
+    """``smooth_pose_fps``: the weight holds at that rate and scales with (fps / rate)^2 elsewhere
+    (stronger at 60 fps, weaker at 10 fps); unset, every rate gets the same weight."""
+    plain = FitConfig()
+    assert plain.at_rate(10.0) is plain and plain.at_rate(60.0).weight_smooth_pose == plain.weight_smooth_pose
+    rated = FitConfig(smooth_pose_fps=30.0)
+    assert rated.at_rate(30.0).weight_smooth_pose == pytest.approx(200.0)
+    assert rated.at_rate(60.0).weight_smooth_pose == pytest.approx(800.0)
+    assert rated.at_rate(10.0).weight_smooth_pose == pytest.approx(200.0 / 9)
+    assert rated.at_rate(10.0).weight_smooth_transl == rated.weight_smooth_transl
+    with pytest.raises(ValueError):
+        FitConfig(smooth_pose_fps=0)

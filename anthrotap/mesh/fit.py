@@ -69,6 +69,12 @@ class FitConfig(BaseModel):
     weight_shape_prior: float = Field(2.0, ge=0)
     weight_smooth_transl: float = Field(2.0, ge=0, description="per cm^2 of second difference")
     weight_smooth_pose: float = Field(200.0, ge=0, description="per rad^2 of second difference")
+    smooth_pose_fps: float | None = Field(
+        None, gt=0, description="the frame rate at which weight_smooth_pose holds: at another rate it is scaled "
+        "by (fps / smooth_pose_fps)^2 (the same motion has smaller second differences per frame at a higher "
+        "rate). None: the same weight at every rate. 30 scored 0.645 over 4,239 labels on the real 60 fps "
+        "cameras against 0.643 over 3,411, and higher delta_avg on all six 10 fps scenes with 5-26% fewer "
+        "points (docs/mesh_recovery.md, '2026-12-18'); not yet the default", examples=[30.0])
     fit_shape: bool = True
     shape_iterations: int = Field(10, ge=0, description="the shape is optimised in the first steps only, then frozen")
     min_keypoints: int = Field(6, ge=1, description="frames with fewer confident keypoints are flagged")
@@ -80,6 +86,13 @@ class FitConfig(BaseModel):
         "does: each named keypoint moved by its landmarks.BLAZEPOSE_OFFSETS_M offset (measured on renders, "
         "bench/keypoint_offsets.py). Off by default: all of them helped the renders and cost the real four cameras "
         "(docs/mesh_recovery.md, '2026-12-17, night')", examples=[("left_hip", "right_hip"), tuple(BLAZEPOSE_OFFSETS_M)])
+
+    def at_rate(self, fps: float) -> "FitConfig":
+        """These settings for frames at ``fps``: ``weight_smooth_pose`` scaled by ``(fps /
+        smooth_pose_fps)^2`` when ``smooth_pose_fps`` is set, else unchanged."""
+        if self.smooth_pose_fps is None:
+            return self
+        return self.model_copy(update={"weight_smooth_pose": self.weight_smooth_pose * (fps / self.smooth_pose_fps) ** 2})
 
     @field_validator("keypoint_offsets")
     @classmethod

@@ -222,8 +222,8 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
         if config.silhouette.enabled else None
     sel = BLAZEPOSE_TO_FIT
     fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
-                     tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body, config.fitting,
-                     silhouettes, config.silhouette)
+                     tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body,
+                     config.fitting.at_rate(fps), silhouettes, config.silhouette)
     stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats, "orientation": orientation_stats,
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),
              "silhouette_frames": int(silhouettes.ok.sum()) if silhouettes is not None else 0}
