@@ -416,6 +416,10 @@ class ObjectStageCache(EntryChecks):
             if exc.errno in (errno.ENOSPC, errno.EDQUOT):
                 raise CacheFull(exc.errno, f"no space left on the scratch file system at {local.parent} while "
                                            f"writing stage {stage!r}: nothing of it was committed") from exc
+            if isinstance(exc, FileNotFoundError) and not committed:  # e.g. the bucket vanished (a store reset)
+                raise FileNotFoundError(errno.ENOENT, f"writing stage {stage!r} to the object store {self.url}: "
+                                                      f"{exc}; nothing of this entry was committed, re-run to "
+                                                      f"resume") from exc
             raise
         except BaseException:
             if uploaded and not committed:  # our data folder is named by no marker: remove it (else clean_staging)

@@ -269,3 +269,20 @@ def test_a_verified_open_of_a_locally_copied_entry_checks_the_store(bucket, tmp_
         cache.open("decode", "v" * 64, verify=True)
     # an unverified open still reads this machine's checked copy (the marker is still there)
     np.testing.assert_array_equal(cache.open("decode", "v" * 64).array("frames"), _frames(4))
+
+
+def test_a_vanished_bucket_fails_the_write_naming_the_store(bucket):
+    """A store reset between runs (moto, MinIO wiped) loses the bucket: the write must fail with an
+    error that names the store, commit nothing, and work again once the bucket is back."""
+    cache = open_cache(f"{bucket}/cache")
+    fs, name = fsspec.url_to_fs(bucket)
+    fs.rmdir(name)
+    fs.invalidate_cache()
+    with pytest.raises(FileNotFoundError, match=f"{bucket}/cache.*nothing of this entry was committed"):
+        with cache.writing("decode", "v" * 64) as out:
+            out.write("frames", _frames())
+    fs.mkdir(name)
+    assert cache.entries() == [] and cache.get_valid("decode", "v" * 64) is None
+    with cache.writing("decode", "v" * 64) as out:
+        out.write("frames", _frames())
+    assert cache.verify("decode", "v" * 64, full=True)
