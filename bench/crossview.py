@@ -127,10 +127,12 @@ def _reprojection_errors(cams, pts, ok, hold: int | None = None):
     views = range(len(cams)) if hold is None else [hold]
     X_all = triangulate(cams, pts, ok) if hold is None else None  # the same for every view
     for v in views:
-        use = ok.copy()
-        if hold is not None:
+        if hold is None:
+            use, X = ok, X_all
+        else:
+            use = ok.copy()
             use[v] = False
-        X = X_all if hold is None else triangulate(cams, pts, use)
+            X = triangulate(cams, pts, use)
         rp = cams[v].project(X)
         e = np.linalg.norm(rp - pts[v], axis=-1)
         errs[v] = np.where(ok[v] & (use.sum(0) >= 2) & np.isfinite(e), e, np.nan)
@@ -356,11 +358,18 @@ def main() -> None:
         # From each of the best few seed combinations before sync: offsets, the seeds again in sync,
         # the offsets again; the run whose offset search ends lowest wins. (From the best one alone, a
         # view's second track could win before sync and lock the search onto wrong offsets.)
+        searched = {}  # seeds -> (offsets, table): starts that meet in the same seeds search once
+
+        def search(seeds):
+            k = tuple(seeds[c][0] for c in sorted(seeds))
+            if k not in searched:
+                searched[k] = find_offsets_joint(views, cams, seeds)
+            return searched[k]
+
         runs = []
         for start in seed_candidates(views, cams, [0] * 4, args.seed_starts):
-            offsets, table = find_offsets_joint(views, cams, start)
-            seeds = seed_tracks(views, cams, offsets)  # again, in sync
-            offsets, table = find_offsets_joint(views, cams, seeds)
+            seeds = seed_tracks(views, cams, search(start)[0])  # again, in sync
+            offsets, table = search(seeds)
             runs.append((min(table.values()), offsets, table, seeds))
         _, offsets, table, seeds = min(runs, key=lambda r: r[0])
     pts, lab, chosen = subject_labels(views, cams, scale256, args.match_px, offsets, seeds)
