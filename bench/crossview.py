@@ -185,7 +185,10 @@ def seed_tracks(views, cams, offsets, min_frames: int = 20) -> dict:
 
 def seed_candidates(views, cams, offsets, n: int, min_frames: int = 20) -> list[dict]:
     """The ``n`` track combinations (one track per view) whose fitted hip centres agree best across
-    views, best first (see :func:`seed_tracks`)."""
+    views, best first (see :func:`seed_tracks`). Agreement is the median error over every view's
+    frames, a frame where the combination's track is missing counting as an infinite error (ties:
+    the median over the frames it has), so a short piece of a split track that agrees well over a
+    few frames does not win over the subject's whole track."""
     import itertools
 
     from anthrotap.mesh.landmarks import FIT_NAMES
@@ -204,11 +207,11 @@ def seed_candidates(views, cams, offsets, n: int, min_frames: int = 20) -> list[
         pts = np.stack([centres[c][p] for c, p in enumerate(combo)])[:, None]  # (C, 1, T, 2)
         pts, ok = _shift(pts, np.isfinite(pts).all(-1), offsets)
         errs = _reprojection_errors(cams, pts.reshape(C, -1, 2), ok.reshape(C, -1))
-        e = np.concatenate(list(errs.values()))
+        e = np.concatenate(list(errs.values()))  # (C * T,): NaN where the track is missing
         if np.isfinite(e).sum() >= min_frames:
-            ranked.append((float(np.nanmedian(e)), combo))
-    ranked.sort(key=lambda r: r[0])
-    combos = [combo for _, combo in ranked[:n]] or [(0,) * C]
+            ranked.append((float(np.median(np.where(np.isnan(e), np.inf, e))), float(np.nanmedian(e)), combo))
+    ranked.sort(key=lambda r: r[:2])
+    combos = [combo for *_, combo in ranked[:n]] or [(0,) * C]
     return [{c: [int(p)] for c, p in enumerate(combo)} for combo in combos]
 
 

@@ -331,15 +331,18 @@ def test_detection_masks_lie_on_the_rendered_body(body):
     assert min(scores) > 0.8, np.round(scores, 3)  # measured 0.92-0.95; a 10% scale error gives 0.14-0.18
 
 
-def test_pose_smoothing_follows_the_frame_rate_only_when_asked():
-    """``smooth_pose_fps``: the weight holds at that rate and scales with (fps / rate)^2 elsewhere
-    (stronger at 60 fps, weaker at 10 fps); unset, every rate gets the same weight."""
-    plain = FitConfig()
-    assert plain.at_rate(10.0) is plain and plain.at_rate(60.0).weight_smooth_pose == plain.weight_smooth_pose
-    rated = FitConfig(smooth_pose_fps=30.0)
-    assert rated.at_rate(30.0).weight_smooth_pose == pytest.approx(200.0)
-    assert rated.at_rate(60.0).weight_smooth_pose == pytest.approx(800.0)
-    assert rated.at_rate(10.0).weight_smooth_pose == pytest.approx(200.0 / 9)
-    assert rated.at_rate(10.0).weight_smooth_transl == rated.weight_smooth_transl
+def test_smoothing_follows_the_frame_rate():
+    """``smoothing_fps`` (30 by default): both smoothing weights hold at that rate and scale with
+    (fps / rate)^2 elsewhere (4x at 60 fps, 1/9 at Let's Dance's 10 fps); None gives every rate the
+    same weights."""
+    rated = FitConfig()
+    assert rated.smoothing_fps == 30.0 and rated.at_rate(30.0) is rated
+    for fps, factor in ((60.0, 4.0), (10.0, 1 / 9), (29.97, (29.97 / 30) ** 2)):
+        at = rated.at_rate(fps)
+        assert at.weight_smooth_pose == pytest.approx(200.0 * factor)
+        assert at.weight_smooth_transl == pytest.approx(2.0 * factor)
+        assert at.weight_3d == rated.weight_3d and at.iterations == rated.iterations  # nothing else moves
+    plain = FitConfig(smoothing_fps=None)
+    assert plain.at_rate(10.0) is plain and plain.at_rate(60.0) is plain
     with pytest.raises(ValueError):
-        FitConfig(smooth_pose_fps=0)
+        FitConfig(smoothing_fps=0)

@@ -14,7 +14,8 @@ people weigh alike):
   landmarks (cm); this fixes the body size, hence the depth (the size-distance ambiguity);
 - pose prior: Gaussian per bone with a per-bone standard deviation (soft joint limits);
 - temporal smoothness: squared second differences of translation, pose and orientation between
-  consecutive frames of a track (gap frames without detections are filled by it);
+  consecutive frames of a track (gap frames without detections are filled by it); its weights
+  hold at ``smoothing_fps`` and scale with the square of the frame rate (``FitConfig.at_rate``);
 - shape prior: Gaussian around the mean phenotype (an average-height prior).
 Initialisation: weak-perspective fit of the world landmarks to the 2D keypoints (depth and root
 position) and Kabsch alignment of the rest keypoints to them (orientation). Two starts per
@@ -69,12 +70,13 @@ class FitConfig(BaseModel):
     weight_shape_prior: float = Field(2.0, ge=0)
     weight_smooth_transl: float = Field(2.0, ge=0, description="per cm^2 of second difference")
     weight_smooth_pose: float = Field(200.0, ge=0, description="per rad^2 of second difference")
-    smooth_pose_fps: float | None = Field(
-        None, gt=0, description="the frame rate at which weight_smooth_pose holds: at another rate it is scaled "
-        "by (fps / smooth_pose_fps)^2 (the same motion has smaller second differences per frame at a higher "
-        "rate). None: the same weight at every rate. 30 scored 0.645 over 4,239 labels on the real 60 fps "
-        "cameras against 0.643 over 3,411, and higher delta_avg on all six 10 fps scenes with 5-26% fewer "
-        "points (docs/mesh_recovery.md, '2026-12-18'); not yet the default", examples=[30.0])
+    smoothing_fps: float | None = Field(
+        30.0, gt=0, description="the frame rate at which weight_smooth_pose and weight_smooth_transl hold: at "
+        "another rate both are scaled by (fps / smoothing_fps)^2 (the same motion has smaller second differences "
+        "per frame at a higher rate: 60 fps gets 4x, Let's Dance's 10 fps 1/9). None: the same weights at every "
+        "rate (the default before 2026-12-18). Against None: real 60 fps cameras 0.643 over 3,411 labels -> "
+        "0.643 over 4,579; 10 fps renders delta_avg up on 18 of 18 scene seeds (mean +0.019) at a median 9% "
+        "fewer points (docs/mesh_recovery.md, '2026-12-18, evening')", examples=[None, 60.0])
     fit_shape: bool = True
     shape_iterations: int = Field(10, ge=0, description="the shape is optimised in the first steps only, then frozen")
     min_keypoints: int = Field(6, ge=1, description="frames with fewer confident keypoints are flagged")
@@ -88,11 +90,13 @@ class FitConfig(BaseModel):
         "(docs/mesh_recovery.md, '2026-12-17, night')", examples=[("left_hip", "right_hip"), tuple(BLAZEPOSE_OFFSETS_M)])
 
     def at_rate(self, fps: float) -> "FitConfig":
-        """These settings for frames at ``fps``: ``weight_smooth_pose`` scaled by ``(fps /
-        smooth_pose_fps)^2`` when ``smooth_pose_fps`` is set, else unchanged."""
-        if self.smooth_pose_fps is None:
+        """These settings for frames at ``fps``: ``weight_smooth_pose`` and ``weight_smooth_transl``
+        scaled by ``(fps / smoothing_fps)^2`` when ``smoothing_fps`` is set, else unchanged."""
+        if self.smoothing_fps is None or fps == self.smoothing_fps:
             return self
-        return self.model_copy(update={"weight_smooth_pose": self.weight_smooth_pose * (fps / self.smooth_pose_fps) ** 2})
+        factor = (fps / self.smoothing_fps) ** 2
+        return self.model_copy(update={"weight_smooth_pose": self.weight_smooth_pose * factor,
+                                       "weight_smooth_transl": self.weight_smooth_transl * factor})
 
     @field_validator("keypoint_offsets")
     @classmethod
