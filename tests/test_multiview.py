@@ -66,3 +66,38 @@ def test_triangulation_recovers_points_through_distortion():
     noisy = pix + rng.normal(0, 1.0, pix.shape)
     err = np.linalg.norm(triangulate(cams, noisy, np.ones((4, 50), bool)) - X, axis=-1)
     assert np.median(err) < 0.005
+
+
+def test_referee_seeds_prefer_the_subjects_whole_track_to_a_short_piece():
+    """bench/crossview.py picks one track per view whose hip centres agree across views. A short
+    piece of a split track (24 of 100 frames, here exact) agrees best over its few frames, also
+    because the other views' triangulation then fits 3 views instead of 4; it must not win over the
+    subject's whole track (it moved the referee's frame offsets on 2026-12-18)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("crossview", Path(__file__).resolve().parents[1] / "bench" / "crossview.py")
+    crossview = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(crossview)  # the bench script, without putting bench/ on sys.path
+    seed_candidates = crossview.seed_candidates
+
+    from anthrotap.mesh.landmarks import FIT_NAMES
+
+    rng = np.random.default_rng(3)
+    cams, T, K = _ring(), 100, len(FIT_NAMES)
+    s = np.linspace(0, 1, T)[:, None]
+    hips = np.hstack([0.4 * np.sin(4 * s), 0.3 * np.cos(3 * s), 1.0 + 0.05 * s])  # (T, 3) the subject's hip centre
+    views = {}
+    for c, cam in enumerate(cams):
+        whole = cam.project(hips) + rng.normal(0, 1.0, (T, 2))  # the subject's track, 1 px noise
+        tracks = [whole]
+        if c == 2:
+            piece = np.full((T, 2), np.nan)
+            piece[40:64] = cam.project(hips[40:64])
+            tracks.append(piece)
+        kp = np.repeat(np.stack(tracks)[:, :, None], K, axis=2)  # (P, T, K, 2): every keypoint at the hips
+        views[f"v{c}_keypoints"] = kp
+        views[f"v{c}_label"] = np.zeros((1, T), bool)
+    best = seed_candidates(views, cams, [0] * 4, 2)
+    assert best[0] == {0: [0], 1: [0], 2: [0], 3: [0]}, best
+    assert best[1] == {0: [0], 1: [0], 2: [1], 3: [0]}  # the piece is still a candidate
