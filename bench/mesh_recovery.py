@@ -130,9 +130,10 @@ def print_seed_means(rows, args) -> None:
               f"{np.mean(m):.2f} ({min(m):.2f}-{max(m):.2f}) | {sum(r['identity_switches'] for r in group)} |", flush=True)
 
 
-def real_clip(out: Path):
+def real_clip(out: Path, config: MeshRecoveryConfig | None = None):
     video = ROOT / "data" / "samples" / "sports2d_demo.mp4"
-    s = annotate_video(video, out, AnnotateConfig(decode=DecodeConfig(max_side=640)))
+    s = annotate_video(video, out, AnnotateConfig(decode=DecodeConfig(max_side=640),
+                                                  mesh_recovery=config or MeshRecoveryConfig()))
     ppf = np.bincount(s["people_per_frame"], minlength=3).tolist()
     detected = np.bincount(s["mesh_recovery_stats"]["detected_per_frame"], minlength=3).tolist()
     n = s["frames"]
@@ -271,9 +272,9 @@ def main():
                         help="run each synthetic scene with its seed plus each of these (e.g. 0 1 2: three "
                              "seeds) and print the means; single 60-frame scenes move a lot with small changes")
     parser.add_argument("--detection", type=json.loads, default={},
-                        help='other DetectionConfig fields for the synthetic part, as JSON: \'{"small_tile_every": 16}\'')
+                        help='other DetectionConfig fields for the synthetic and real parts, as JSON: \'{"small_tile_every": 16}\'')
     parser.add_argument("--mesh-settings", type=json.loads, default={},
-                        help='other MeshRecoveryConfig fields for the synthetic part, as JSON: '
+                        help='other MeshRecoveryConfig fields for the synthetic and real parts, as JSON: '
                              '\'{"silhouette": {"weight": 20}}\'')
     args = parser.parse_args()
     body = load_body_model()
@@ -303,7 +304,7 @@ def main():
         report["referee"] = referee_agreement(body, ids)
         print("renderer truth vs exact ray casting (20 frames, 300 vertices per person):", json.dumps(report["referee"]))
     if "real" in args.part:
-        report["real"] = real_clip(args.out)
+        report["real"] = real_clip(args.out, mesh_config)
         print("Sports2D demo clip (640x360):", json.dumps(report["real"], indent=1))
     if "calls" in args.part:
         report["calls"] = calls()

@@ -139,3 +139,54 @@ def test_a_lone_observation_of_the_person_behind_moves_to_their_track():
     kept, _ = relink_tracks(frames, tracks)
     assert any(len(set(_owner(kept, truth)[p][_owner(kept, truth)[p] >= 0].tolist())) == 2
                for p in range(kept.n_people))
+
+
+def _shaded(frames, truth, colour, frames_in_shade, factor):
+    """The frames with ``colour``'s torso and legs darkened by ``factor`` (the person walked into
+    shade or against the light: hue and saturation stay, brightness drops)."""
+    out = frames.copy()
+    for t in frames_in_shade:
+        kp = truth[colour][t]
+        box = np.nan_to_num(np.array([kp[:, 0].min() - 8, kp[:, 1].min() - 8, kp[:, 0].max() + 8, kp[:, 1].max() + 8]))
+        x0, y0, x1, y1 = np.clip(box, 0, [W, H, W, H]).astype(int)
+        patch = out[t, y0:y1, x0:x1].astype(np.float32)
+        person = np.abs(patch - 128).max(-1) > 0  # not the grey background
+        patch[person] *= factor
+        out[t, y0:y1, x0:x1] = patch.astype(np.uint8)
+    return out
+
+
+def test_a_person_who_returns_in_shade_keeps_one_track_with_brightness_left_out():
+    red = np.linspace(60, 200, T)
+    red[12:28] = np.nan
+    red[28:] = np.linspace(420, 380, T - 28)
+    frames, truth = _scene({"red": red, "green": np.full(T, 250.0)})
+    first, second = np.arange(0, 12), np.arange(28, T)
+    frames = _shaded(frames, truth, "red", second, 0.4)  # back, but in shade
+    tracks = _tracks([[(first, truth["red"][first])], [(np.arange(T), truth["green"])],
+                      [(second, truth["red"][second])]])
+    by_brightness, _ = relink_tracks(frames, tracks)
+    assert by_brightness.n_people == 3  # the default histograms see someone else
+    fixed, stats = relink_tracks(frames, tracks, ReidConfig(value_bins=1))
+    assert fixed.n_people == 2
+    owner = _owner(fixed, truth)  # colours sorted: green 0, red 1
+    for p in range(2):
+        assert len(set(owner[p][owner[p] >= 0].tolist())) == 1
+    assert sorted((owner == 1).sum(1).tolist()) == [0, 24]
+
+
+def test_specks_found_now_and_then_are_linked_to_nothing():
+    # a pose-like speck in foliage, found by the tile search in a few frames at a time: the same
+    # colours at the same place, so appearance and motion would chain the pieces into a track
+    frames, truth = _scene({"green": np.full(T, 250.0)})
+    runs = [np.arange(s, s + 3) for s in (2, 10, 18, 26, 34)]
+    tracks = _tracks([[(r, truth["green"][r])] for r in runs])
+    chained, _ = relink_tracks(frames, tracks)
+    assert chained.n_people == 1 and chained.observed.sum() == 15
+    kept_apart, stats = relink_tracks(frames, tracks, ReidConfig(min_link_frames=5))
+    assert kept_apart.n_people == len(runs) and stats["links"] == 0
+    # pieces long enough still link
+    long_runs = [np.arange(0, 15), np.arange(22, T)]
+    whole, _ = relink_tracks(frames, _tracks([[(r, truth["green"][r])] for r in long_runs]),
+                             ReidConfig(min_link_frames=5))
+    assert whole.n_people == 1

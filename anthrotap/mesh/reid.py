@@ -15,7 +15,10 @@ where two people overlap it may follow the wrong one, and a person who leaves an
    ``motion_frames``), the motion term capped at ``reentry_cost`` (what a link past
    ``motion_frames`` pays): a person may come back anywhere, so far from the prediction only
    appearance can justify a link. Links above ``max_cost`` are refused. Two tracklets that
-   overlap in time are never linked.
+   overlap in time are never linked, nor is a tracklet observed in fewer than ``min_link_frames``
+   frames (1 by default: no limit). The histogram's bins are settings (``value_bins=1`` leaves
+   brightness out, for people who walk into shade; it confuses people in crowds, so the default
+   keeps 4: docs/mesh_recovery.md, '2026-12-18, night').
 4. **Swap frames** inside each contact episode: where two tracks are both observed and each
    frame's appearance matches the other track's better (by ``swap_margin``), the two
    observations change tracks (the cut frame itself may hold either person).
@@ -44,7 +47,6 @@ __all__ = ["ReidConfig", "relink_tracks", "appearance_descriptors"]
 _I = BLAZEPOSE_NAMES.index
 _TORSO = [_I("left_shoulder"), _I("right_shoulder"), _I("right_hip"), _I("left_hip")]
 _THIGHS = [(_I("left_hip"), _I("left_knee")), (_I("right_hip"), _I("right_knee"))]
-_H_BINS, _S_BINS, _V_BINS = 8, 4, 4
 
 
 class ReidConfig(BaseModel):
@@ -65,25 +67,32 @@ class ReidConfig(BaseModel):
     move_lone_frames: bool = Field(False, description="move a track's observation of someone else to that person's "
                                                        "track where it is not observed (step 5; not the default: "
                                                        "see docs/mesh_recovery.md)")
+    hue_bins: int = Field(8, ge=1, le=180, description="appearance histogram bins of hue")
+    saturation_bins: int = Field(4, ge=1, le=256, description="appearance histogram bins of saturation")
+    value_bins: int = Field(4, ge=1, le=256, description="appearance histogram bins of value (brightness): fewer "
+                            "make the appearance less sensitive to lighting (a person walking into shade)")
+    min_link_frames: int = Field(1, ge=1, description="pieces observed in fewer frames are linked to nothing (specks "
+                                 "found now and then in foliage look alike and stay in place)")
     lone_window: int = Field(15, ge=1, description="the receiving track must be observed within this many frames")
 
 
-def _polygon_hist(hsv: np.ndarray, points: np.ndarray, thickness: int = 0) -> tuple[np.ndarray, int]:
-    """Hue-saturation-value histogram (flat, unnormalised) of the pixels inside a polygon (or along a
-    thick line when ``thickness`` > 0), and the pixel count."""
+def _polygon_hist(hsv: np.ndarray, points: np.ndarray, bins: tuple[int, int, int],
+                  thickness: int = 0) -> tuple[np.ndarray, int]:
+    """Hue-saturation-value histogram (flat, unnormalised; ``bins`` per channel) of the pixels
+    inside a polygon (or along a thick line when ``thickness`` > 0), and the pixel count."""
     H, W = hsv.shape[:2]
     x0, y0 = np.floor(points.min(0) - thickness).astype(int)
     x1, y1 = np.ceil(points.max(0) + thickness).astype(int) + 1
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
     if x1 - x0 < 2 or y1 - y0 < 2:
-        return np.zeros(_H_BINS * _S_BINS * _V_BINS, np.float64), 0
+        return np.zeros(int(np.prod(bins)), np.float64), 0
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
     local = np.round(points - [x0, y0]).astype(np.int32)
     if thickness:
         cv2.line(mask, tuple(int(v) for v in local[0]), tuple(int(v) for v in local[1]), 1, thickness)
     else:
         cv2.fillConvexPoly(mask, local, 1)
-    hist = cv2.calcHist([np.ascontiguousarray(hsv[y0:y1, x0:x1])], [0, 1, 2], mask, [_H_BINS, _S_BINS, _V_BINS],
+    hist = cv2.calcHist([np.ascontiguousarray(hsv[y0:y1, x0:x1])], [0, 1, 2], mask, list(bins),
                         [0, 180, 0, 256, 0, 256])
     return hist.ravel().astype(np.float64), int(mask.sum())
 
@@ -104,7 +113,8 @@ def appearance_descriptors(frames, tracks: PersonTracks, config: ReidConfig | No
     config = config or ReidConfig()
     frames = as_frames(frames)
     P, T = tracks.observed.shape
-    D = 2 * _H_BINS * _S_BINS * _V_BINS
+    bins = (config.hue_bins, config.saturation_bins, config.value_bins)
+    D = 2 * int(np.prod(bins))
     out = np.full((P, T, D), np.nan, np.float32)
     for t in range(T):
         people = np.flatnonzero(tracks.observed[:, t])
@@ -121,14 +131,14 @@ def appearance_descriptors(frames, tracks: PersonTracks, config: ReidConfig | No
             if hsv is None:
                 hsv = cv2.cvtColor(np.asarray(frames[t]), cv2.COLOR_RGB2HSV)
             centre = torso.mean(0)
-            h_torso, n = _polygon_hist(hsv, centre + 0.8 * (torso - centre))  # inside the outline
+            h_torso, n = _polygon_hist(hsv, centre + 0.8 * (torso - centre), bins)  # inside the outline
             if n < 4:
                 continue
             h_legs = np.zeros_like(h_torso)
             width = max(2, int(round(0.25 * np.linalg.norm(torso[0] - torso[1]))))
             for a, b in _THIGHS:
                 if conf[a] >= config.min_confidence and conf[b] >= config.min_confidence:
-                    h_legs += _polygon_hist(hsv, kp[[a, b]].astype(np.float64), width)[0]
+                    h_legs += _polygon_hist(hsv, kp[[a, b]].astype(np.float64), bins, width)[0]
             parts = [h / h.sum() if h.sum() > 0 else h for h in (h_torso, h_legs)]
             weight = np.array([0.6, 0.4]) if parts[1].sum() > 0 else np.array([1.0, 0.0])
             desc = np.concatenate([np.sqrt(w * part) for w, part in zip(weight, parts)])
@@ -220,7 +230,7 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
         vel = (centre(b_end) - centre(boxes[p, prev])) / max(a[-1] - prev, 1)
         diag = max(np.hypot(b_end[2] - b_end[0], b_end[3] - b_end[1]), 1.0)
         for j, (q, b) in enumerate(pieces):
-            if b[0] <= a[-1]:
+            if b[0] <= a[-1] or min(len(a), len(b)) < config.min_link_frames:
                 continue
             gap = b[0] - a[-1]
             if ends[i] is not None and starts[j] is not None:
