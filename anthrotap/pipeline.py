@@ -18,7 +18,7 @@ from .body import farthest_point_sampling
 from .camera import Intrinsics, in_image, project
 from .filtering import FilterParams, FilterResult, filter_tracks, training_visibility
 from .flow import FlowConfig, compute_flows
-from .mesh.posed_vertices import vertex_windows
+from .mesh.posed_vertices import vertex_subset
 from .embree_occlusion import OcclusionScene
 from .visibility import DEFAULT_EPS_HIT, NEAR_Z, visible
 
@@ -96,10 +96,8 @@ def project_tracks(people_vertices, tracked, vertex_ids, intrinsics: Intrinsics)
     tracked = as_array(tracked, "tracked", "P,T", dims).astype(bool)
     ids = as_array(vertex_ids, "vertex_ids", "Q", dims).astype(np.int64)
     P, T, Q = dims["P"], dims["T"], dims["Q"]
-    xy = np.empty((P, T, Q, 2), np.float32)
-    in_front = np.empty((P, T, Q), bool)
-    for t0, t1, block in vertex_windows(verts):  # a window of frames at a time: bounded memory
-        xy[:, t0:t1], in_front[:, t0:t1] = project(block[:, :, ids], intrinsics)
+    # only the sampled vertices are posed (a lazily posed mesh skins just those)
+    xy, in_front = project(vertex_subset(verts, ids), intrinsics)
     xy = xy.transpose(0, 2, 1, 3).reshape(P * Q, T, 2)
     in_front = in_front.transpose(0, 2, 1).reshape(P * Q, T)
     tracked_n = np.repeat(tracked, Q, axis=0)

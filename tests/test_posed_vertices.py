@@ -40,3 +40,27 @@ def test_lazy_posing_matches_posing_all_at_once(body):
     vis = visibility_sequence(lazy, tracked, body.faces, ids)
     np.testing.assert_array_equal(vis, visibility_sequence(full, tracked, body.faces, ids))
     assert vis[:len(ids)].any() and not vis.all()  # people side by side: some points hidden, most seen
+
+
+def test_skinning_some_vertices_matches_posing_the_whole_mesh(body):
+    # shapes, turns and poses away from the defaults: every term of the skinning is exercised
+    from anthrotap.mesh.posed_vertices import vertex_subset
+
+    P, T, J = 2, 7, body.n_bones
+    rng = np.random.default_rng(11)
+    body_pose = (0.4 * rng.standard_normal((P, T, J, 3))).astype(np.float32)
+    shape = rng.uniform(0.05, 0.95, (P, len(PHENOTYPE_LABELS))).astype(np.float32)
+    orient = rng.normal(0, 1.0, (P, T, 3)).astype(np.float32)
+    transl = np.tile(np.float32([0.3, -0.2, 4.0]), (P, T, 1))
+    tracked = rng.random((P, T)) < 0.8
+    tracked[0, 0] = True
+    ids = rng.choice(body.n_vertices, 250, replace=False)
+    lazy = PosedVertices(body, body_pose, shape, orient, transl, tracked)
+    sub = lazy.subset(ids)
+    assert sub.shape == (P, T, len(ids), 3) and sub.dtype == np.float32
+    for p in range(P):
+        ts = np.flatnonzero(tracked[p])
+        whole = body.posed_vertices(body_pose[p, ts], shape[p:p + 1], orient[p, ts], transl[p, ts])[:, ids]
+        np.testing.assert_allclose(sub[p, ts], whole, atol=1e-5)
+    assert np.isnan(sub[~tracked]).all() and np.isfinite(sub[tracked]).all()
+    np.testing.assert_allclose(vertex_subset(np.asarray(lazy), ids), sub, atol=1e-5)  # an array: indexed

@@ -24,7 +24,7 @@ import torch
 from ..body import ANNY_TO_CAMERA, BodyModel, _rotvec_to_matrix
 from .landmarks import FIT_NAMES
 
-__all__ = ["KeypointModel"]
+__all__ = ["KeypointModel", "rest_model", "skin_vertices"]
 
 
 class KeypointModel:
@@ -146,11 +146,7 @@ class KeypointModel:
     def rest_model(self, phenotype: torch.Tensor) -> dict:
         """Anny's rest model of each shape (S, 6) -> {"rest_vertices", "rest_bone_poses", ...}:
         the costly part of :meth:`shape_coefficients`, shareable between models of one body."""
-        model = self.body.anny
-        S = phenotype.shape[0]
-        blend = model._get_phenotype_blendshape_coefficients(
-            phenotype, torch.zeros(S, len(model.local_change_labels)), torch.zeros(S, len(model.facial_action_labels)))
-        return model.get_rest_model(blend)
+        return rest_model(self.body, phenotype)
 
     def shape_coefficients(self, phenotype: torch.Tensor, rest: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-shape terms.
@@ -294,3 +290,53 @@ class KeypointModel:
         v = torch.as_tensor(np.asarray(vertices, np.float32))
         return torch.einsum("kv,bvd->bkd", self._regressor_weights, v).numpy()
 
+
+
+
+def rest_model(body: BodyModel, phenotype: torch.Tensor) -> dict:
+    """Anny's rest model of each shape (S, 6) -> {"rest_vertices" (S, V, 3), "rest_bone_poses"
+    (S, J, 4, 4), ...}: the per-shape part of posing."""
+    model = body.anny
+    S = phenotype.shape[0]
+    blend = model._get_phenotype_blendshape_coefficients(
+        phenotype, torch.zeros(S, len(model.local_change_labels)), torch.zeros(S, len(model.facial_action_labels)))
+    return model.get_rest_model(blend)
+
+
+def skin_vertices(body: BodyModel, vertex_ids, body_pose, phenotype, global_orient=None, transl=None,
+                  rest: dict | None = None) -> torch.Tensor:
+    """Camera-frame positions of some mesh vertices only, by linear blend skinning of those
+    vertices (what a whole-mesh pass of :meth:`BodyModel.posed_vertices_torch` gives for them, up
+    to float32 rounding, at a small share of its cost for a few hundred vertices).
+
+    Parameters
+    ----------
+    vertex_ids : (n,) int
+    body_pose : (B, J, 3) axis-angle per bone (entry 0 ignored), as :class:`BodyModel`
+    phenotype : (1, 6) one shape for every row
+    global_orient : (B, 3) axis-angle, camera frame; transl : (B, 3) metres
+    rest : :func:`rest_model` of ``phenotype`` when already computed
+
+    Returns
+    -------
+    (B, n, 3) float32 camera frame
+    """
+    model = body.anny
+    ids = torch.as_tensor(np.asarray(vertex_ids, np.int64))
+    rest = rest_model(body, phenotype) if rest is None else rest
+    B, J = body_pose.shape[:2]
+    pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
+    pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
+    transforms, _ = model.get_bone_transforms(pose, rest["rest_bone_poses"].expand(B, -1, -1, -1))  # (B, J, 4, 4)
+    # skinning weights of the chosen vertices as a dense (n, J) matrix: x_v = sum_j w_vj T_j [r_v; 1]
+    weights = torch.zeros(len(ids), J, dtype=torch.float32).scatter_add_(
+        1, model.vertex_bone_indices[ids].long(), model.vertex_bone_weights[ids].to(torch.float32))
+    blended = (weights @ transforms[:, :, :3, :].reshape(B, J, 12)).reshape(B, len(ids), 3, 4)
+    verts = rest["rest_vertices"][0, ids]  # (n, 3)
+    points = blended[..., :3] @ verts[:, :, None] + blended[..., 3:]  # (B, n, 3, 1)
+    points = points[..., 0] @ torch.as_tensor(ANNY_TO_CAMERA, dtype=torch.float32).T
+    if global_orient is not None:
+        points = points @ _rotvec_to_matrix(global_orient).transpose(-1, -2)
+    if transl is not None:
+        points = points + transl[:, None]
+    return points

@@ -3,12 +3,15 @@
 A video's meshes as one array (P, T, V, 3) grow with its length (3 people x 1,000 frames of the
 13,718-vertex Anny mesh: 494 MB in float32). Stages read them frame by frame (ray casting) or
 in windows (projection, overlays), so :class:`PosedVertices` keeps only the pose parameters and
-poses the frames asked for, caching the last window.
+poses the frames asked for, caching the last window. :meth:`PosedVertices.subset` poses only
+some vertices (projection of the sampled track vertices, overlays): for Anny by linear blend
+skinning of those vertices alone (:func:`anthrotap.mesh.keypoints.skin_vertices`), the same
+numbers as posing the whole mesh up to float32 rounding.
 """
 
 import numpy as np
 
-__all__ = ["PosedVertices", "vertex_windows"]
+__all__ = ["PosedVertices", "vertex_windows", "vertex_subset"]
 
 
 class PosedVertices:
@@ -59,6 +62,35 @@ class PosedVertices:
         self._cached = (t0, t1, out)
         return out
 
+    def subset(self, vertex_ids, batch: int = 512) -> np.ndarray:
+        """(P, T, n, 3) float32 camera-frame positions of vertices ``vertex_ids`` (n,), NaN where
+        not tracked. For Anny only those vertices are skinned (a few per cent of a whole-mesh
+        pass for a few hundred vertices); other models pose whole windows and index them."""
+        from ..body import BodyModel
+
+        ids = np.asarray(vertex_ids, np.int64)
+        P, T = self.shape[:2]
+        out = np.full((P, T, len(ids), 3), np.nan, np.float32)
+        if not isinstance(self.model, BodyModel):
+            for t0, t1, block in self.windows():
+                out[:, t0:t1] = block[:, :, ids]
+            return out
+        import torch
+
+        from .keypoints import rest_model, skin_vertices
+
+        with torch.no_grad():
+            for p in range(P):
+                rows = np.flatnonzero(self.tracked[p])
+                shape = torch.as_tensor(self.shape_params[p:p + 1], dtype=torch.float32)
+                rest = rest_model(self.model, shape) if len(rows) else None
+                for start in range(0, len(rows), batch):
+                    ts = rows[start:start + batch]
+                    part = lambda a: torch.from_numpy(np.ascontiguousarray(a[p, ts], np.float32))
+                    out[p, ts] = skin_vertices(self.model, ids, part(self.body_pose), shape, part(self.global_orient),
+                                               part(self.transl), rest).numpy()
+        return out
+
     def frame(self, t: int) -> np.ndarray:
         """(P, V, 3) vertices of frame t (posing the window that holds it)."""
         t = int(t)
@@ -97,3 +129,16 @@ def vertex_windows(vertices, frames: int = 32):
     T = vertices.shape[1]
     for t0 in range(0, T, frames):
         yield t0, min(t0 + frames, T), vertices[:, t0:t0 + frames]
+
+
+def vertex_subset(vertices, vertex_ids) -> np.ndarray:
+    """(P, T, n, 3) float32 the vertices ``vertex_ids`` (n,) of a (P, T, V, 3) vertex array or
+    :class:`PosedVertices` (which skins only those vertices, :meth:`PosedVertices.subset`)."""
+    if isinstance(vertices, PosedVertices):
+        return vertices.subset(vertex_ids)
+    ids = np.asarray(vertex_ids, np.int64)
+    P, T = vertices.shape[:2]
+    out = np.empty((P, T, len(ids), 3), np.float32)
+    for t0, t1, block in vertex_windows(vertices):  # a window at a time: a cache array stays on disk
+        out[:, t0:t1] = block[:, :, ids]
+    return out

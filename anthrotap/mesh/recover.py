@@ -28,7 +28,7 @@ from .fit import BodyFit, FitConfig, fit_people
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
 from .orientation import OrientationConfig, repair_left_right
-from .posed_vertices import PosedVertices, vertex_windows
+from .posed_vertices import PosedVertices
 from .recall import RecallConfig, recover_missed
 from .reid import ReidConfig, relink_tracks
 from .silhouette import SilhouetteConfig, mask_pool, person_silhouettes
@@ -92,13 +92,11 @@ class MeshSequence:
     def overlay_points(self, n: int = 1500) -> np.ndarray:
         """(P, T, n, 2) pixel xy of n evenly picked vertices per person (for the mesh overlay)."""
         from ..camera import project
+        from .posed_vertices import vertex_subset
 
-        P, T, V = self.vertices.shape[:3]
+        V = self.vertices.shape[2]
         pick = np.linspace(0, V - 1, min(n, V)).astype(np.int64)
-        out = np.empty((P, T, len(pick), 2), np.float32)
-        for t0, t1, block in vertex_windows(self.vertices):
-            out[:, t0:t1] = project(block[:, :, pick], self.intrinsics)[0]
-        return out
+        return project(vertex_subset(self.vertices, pick), self.intrinsics)[0].astype(np.float32)
 
 
 def _pose_tracks(model, body_pose, shape, global_orient, transl, tracked) -> PosedVertices:
