@@ -3,7 +3,8 @@ Unavailable`` (SQLite ``database is locked`` inside the server), each costing a 
 Prefect's client, and what a fully cached dataset run costs per video because of it.
 
 A dataset of ``--videos`` copies of a short clip (``--frames`` frames at ``--max-side`` px)
-goes through the ``annotate`` flow on Prefect's test-harness server (SQLite); after one run
+goes through the ``annotate`` flow on Prefect's test-harness server (SQLite), or the server at
+``--api-url`` (e.g. one on PostgreSQL); after one run
 that fills the cache, ``--repeats`` fully cached runs are timed. Every HTTP reply of Prefect's
 clients (sync and async) is counted here; the baseline is the same dataset's run time less
 2 s per 503, i.e. what the run would take without the back-offs.
@@ -56,6 +57,8 @@ def main():
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--max-side", type=int, default=160)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--api-url", help="a running Prefect server's API (http://127.0.0.1:PORT/api) instead of the "
+                        "test harness's temporary SQLite one, e.g. a server on PostgreSQL")
     args = parser.parse_args()
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
@@ -78,7 +81,11 @@ def main():
                                         decode=DecodeConfig(max_side=args.max_side, max_frames=args.frames),
                                         export={"min_training_frames": 0}))
         runs = []
-        with prefect_test_harness(server_startup_timeout=120):
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        server = temporary_settings({PREFECT_API_URL: args.api_url}) if args.api_url else \
+            prefect_test_harness(server_startup_timeout=120)
+        with server:
             annotate(params)  # fills the cache
             for _ in range(args.repeats):
                 counter.clear()
@@ -93,7 +100,8 @@ def main():
         shutil.rmtree(work, ignore_errors=True)
     s = np.median([r["seconds"] for r in runs])
     n = np.median([r["replies_503"] for r in runs])
-    print(f"fully cached run of {args.videos} videos ({args.frames} frames at {args.max_side} px): median {s:.2f} s = "
+    where = args.api_url or "the test harness's SQLite server"
+    print(f"{where}: fully cached run of {args.videos} videos ({args.frames} frames at {args.max_side} px): median {s:.2f} s = "
           f"{s / args.videos:.2f} s per video; 503 replies {n:g} per run; without the 2 s back-offs "
           f"(baseline) {max(s - 2 * n, 0) / args.videos:.2f} s per video")
 
