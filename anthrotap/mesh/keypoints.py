@@ -26,6 +26,8 @@ from .landmarks import FIT_NAMES
 
 __all__ = ["KeypointModel", "rest_model", "skin_vertices"]
 
+_TO_CAMERA = torch.tensor(ANNY_TO_CAMERA, dtype=torch.float32)  # Anny's axes -> camera axes
+
 
 class KeypointModel:
     """Regressed keypoints (camera frame) of a :class:`BodyModel`, differentiable, fast.
@@ -65,7 +67,6 @@ class KeypointModel:
         self._entry_weight = weights[:, self.support][:, self._entry_vertex] * bone_w[used][None]  # (K, M)
         self._n_bones = body.n_bones
         self._regressor_weights = weights
-        self._to_camera = torch.tensor(ANNY_TO_CAMERA, dtype=torch.float32)
         self.active_bones = None if active_bones is None else tuple(int(b) for b in active_bones)
         self._offsets = None
         if offsets:
@@ -218,11 +219,7 @@ class KeypointModel:
         B = body_pose.shape[0]
         if self.active_bones is not None:
             return self._pruned_poses(body_pose, rest_bone_poses.expand(B, -1, -1, -1))
-        J = body_pose.shape[1]
-        pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
-        pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
-        transforms, _ = self.body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
-        return transforms
+        return _skinning_transforms(self.body, body_pose, rest_bone_poses)
 
     def points(self, transforms, coeffs, global_orient=None, transl=None, global_rotation=None,
                shape_index=None) -> torch.Tensor:
@@ -240,14 +237,7 @@ class KeypointModel:
             kp = torch.einsum("bjrc,bkjc->bkr", transforms[:, :, :3, :], coeffs.expand(B, -1, -1, -1))
         else:
             kp = self._points_by_shape(transforms, coeffs, torch.as_tensor(shape_index))
-        kp = kp @ self._to_camera.T
-        if global_orient is not None:
-            global_rotation = _rotvec_to_matrix(global_orient)
-        if global_rotation is not None:
-            kp = kp @ global_rotation.transpose(-1, -2)
-        if transl is not None:
-            kp = kp + transl[:, None]
-        return kp
+        return _placed(kp, global_orient, transl, global_rotation)
 
     @staticmethod
     def _points_by_shape(transforms, coeffs, shape_index) -> torch.Tensor:
@@ -291,6 +281,27 @@ class KeypointModel:
         return torch.einsum("kv,bvd->bkd", self._regressor_weights, v).numpy()
 
 
+def _skinning_transforms(body: BodyModel, body_pose, rest_bone_poses) -> torch.Tensor:
+    """(B, J, 4, 4) Anny's skinning transforms of every bone for axis-angle ``body_pose`` (B, J, 3)
+    (entry 0 ignored) and rest bone poses (1 or B, J, 4, 4)."""
+    B, J = body_pose.shape[:2]
+    pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
+    pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
+    transforms, _ = body.anny.get_bone_transforms(pose, rest_bone_poses.expand(B, -1, -1, -1))
+    return transforms
+
+
+def _placed(points, global_orient=None, transl=None, global_rotation=None) -> torch.Tensor:
+    """(B, K, 3) body-frame points in Anny's axes -> camera frame: axes swapped, turned by
+    ``global_orient`` (B, 3) axis-angle or ``global_rotation`` (B, 3, 3), moved by ``transl`` (B, 3)."""
+    points = points @ _TO_CAMERA.T
+    if global_orient is not None:
+        global_rotation = _rotvec_to_matrix(global_orient)
+    if global_rotation is not None:
+        points = points @ global_rotation.transpose(-1, -2)
+    if transl is not None:
+        points = points + transl[:, None]
+    return points
 
 
 def rest_model(body: BodyModel, phenotype: torch.Tensor) -> dict:
@@ -325,18 +336,11 @@ def skin_vertices(body: BodyModel, vertex_ids, body_pose, phenotype, global_orie
     ids = torch.as_tensor(np.asarray(vertex_ids, np.int64))
     rest = rest_model(body, phenotype) if rest is None else rest
     B, J = body_pose.shape[:2]
-    pose = torch.eye(4, dtype=torch.float32).repeat(B, J, 1, 1)
-    pose[:, 1:, :3, :3] = _rotvec_to_matrix(body_pose[:, 1:])
-    transforms, _ = model.get_bone_transforms(pose, rest["rest_bone_poses"].expand(B, -1, -1, -1))  # (B, J, 4, 4)
+    transforms = _skinning_transforms(body, body_pose, rest["rest_bone_poses"])  # (B, J, 4, 4)
     # skinning weights of the chosen vertices as a dense (n, J) matrix: x_v = sum_j w_vj T_j [r_v; 1]
     weights = torch.zeros(len(ids), J, dtype=torch.float32).scatter_add_(
         1, model.vertex_bone_indices[ids].long(), model.vertex_bone_weights[ids].to(torch.float32))
     blended = (weights @ transforms[:, :, :3, :].reshape(B, J, 12)).reshape(B, len(ids), 3, 4)
     verts = rest["rest_vertices"][0, ids]  # (n, 3)
-    points = blended[..., :3] @ verts[:, :, None] + blended[..., 3:]  # (B, n, 3, 1)
-    points = points[..., 0] @ torch.as_tensor(ANNY_TO_CAMERA, dtype=torch.float32).T
-    if global_orient is not None:
-        points = points @ _rotvec_to_matrix(global_orient).transpose(-1, -2)
-    if transl is not None:
-        points = points + transl[:, None]
-    return points
+    points = (blended[..., :3] @ verts[:, :, None] + blended[..., 3:])[..., 0]  # (B, n, 3)
+    return _placed(points, global_orient, transl)

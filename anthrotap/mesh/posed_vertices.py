@@ -69,21 +69,21 @@ class PosedVertices:
         from ..body import BodyModel
 
         ids = np.asarray(vertex_ids, np.int64)
-        P, T = self.shape[:2]
-        out = np.full((P, T, len(ids), 3), np.nan, np.float32)
         if not isinstance(self.model, BodyModel):
-            for t0, t1, block in self.windows():
-                out[:, t0:t1] = block[:, :, ids]
-            return out
+            return _indexed(self, ids)
         import torch
 
         from .keypoints import rest_model, skin_vertices
 
+        P, T = self.shape[:2]
+        out = np.full((P, T, len(ids), 3), np.nan, np.float32)
         with torch.no_grad():
             for p in range(P):
                 rows = np.flatnonzero(self.tracked[p])
+                if not len(rows):
+                    continue
                 shape = torch.as_tensor(self.shape_params[p:p + 1], dtype=torch.float32)
-                rest = rest_model(self.model, shape) if len(rows) else None
+                rest = rest_model(self.model, shape)
                 for start in range(0, len(rows), batch):
                     ts = rows[start:start + batch]
                     part = lambda a: torch.from_numpy(np.ascontiguousarray(a[p, ts], np.float32))
@@ -136,9 +136,14 @@ def vertex_subset(vertices, vertex_ids) -> np.ndarray:
     :class:`PosedVertices` (which skins only those vertices, :meth:`PosedVertices.subset`)."""
     if isinstance(vertices, PosedVertices):
         return vertices.subset(vertex_ids)
-    ids = np.asarray(vertex_ids, np.int64)
+    return _indexed(vertices, np.asarray(vertex_ids, np.int64))
+
+
+def _indexed(vertices, ids: np.ndarray) -> np.ndarray:
+    """(P, T, n, 3) float32 ``vertices[:, :, ids]``, a window at a time (a cache array stays on
+    disk; a :class:`PosedVertices` poses whole windows, NaN where not tracked)."""
     P, T = vertices.shape[:2]
     out = np.empty((P, T, len(ids), 3), np.float32)
-    for t0, t1, block in vertex_windows(vertices):  # a window at a time: a cache array stays on disk
+    for t0, t1, block in vertex_windows(vertices):
         out[:, t0:t1] = block[:, :, ids]
     return out

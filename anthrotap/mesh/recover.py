@@ -96,7 +96,7 @@ class MeshSequence:
 
         V = self.vertices.shape[2]
         pick = np.linspace(0, V - 1, min(n, V)).astype(np.int64)
-        return project(vertex_subset(self.vertices, pick), self.intrinsics)[0].astype(np.float32)
+        return project(vertex_subset(self.vertices, pick), self.intrinsics)[0]
 
 
 def _pose_tracks(model, body_pose, shape, global_orient, transl, tracked) -> PosedVertices:
