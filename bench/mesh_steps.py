@@ -6,6 +6,9 @@ must exist there) and take medians:
 
     PYTHONPATH=. .venv/bin/python bench/mesh_steps.py new
     PYTHONPATH=/tmp/old_checkout .venv/bin/python bench/mesh_steps.py old
+
+A second argument sets DetectionConfig fields (JSON), e.g. one setting against the default in one
+checkout: ``bench/mesh_steps.py gated '{"unchanged_below": 16}'``.
 """
 
 import json
@@ -56,7 +59,7 @@ def main() -> None:
     frames, fps = read_frames(ROOT / "data/samples/sports2d_demo.mp4", DecodeConfig(max_side=640, max_frames=120))
     K = Intrinsics.default(frames.shape[2], frames.shape[1])
     body = load_body_model()
-    config, pool = DetectionConfig(), mask_pool()
+    config, pool = DetectionConfig(**(json.loads(sys.argv[2]) if len(sys.argv) > 2 else {})), mask_pool()
     t0 = time.perf_counter()
     det = detect_people(frames, fps, config, pool)
     t_det = time.perf_counter() - t0

@@ -142,3 +142,55 @@ def test_search_backoff_searches_less_and_keeps_the_people(clip, detections, mon
     found = lambda d: [keypoint_boxes(d.keypoints[t, :d.count[t]], d.confidence[t, :d.count[t]]) for t in range(len(frames))]
     same = [len(a) == 0 or (len(b) and (box_iou(a[:, None], b[None]) > 0.5).any(1).all()) for a, b in zip(found(fixed), found(backed))]
     assert np.mean(same) >= 0.7, np.flatnonzero(~np.array(same))
+
+
+@pytest.fixture(scope="module")
+def newcomer(sample_video):
+    """32 frames of a still, blurred Sports2D background; from frame 17 on, a walking person
+    (cut from the real frame 60) stands in its top-left corner at 81 px tall, too small for the
+    whole-frame detector (checked in the test): only the small tiles find them."""
+    import cv2
+
+    frames, _ = read_frames(sample_video, DecodeConfig(max_side=640, max_frames=61))
+    frame = frames[60]
+    person = cv2.resize(frame[190:352, 445:556], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    clip = np.repeat(cv2.GaussianBlur(frame, (0, 0), 40)[None], 32, 0)
+    clip[17:, 40:40 + person.shape[0], 60:60 + person.shape[1]] = person
+    return clip
+
+
+def test_unchanged_tiles_are_not_searched_again_and_a_newcomer_still_is(newcomer, monkeypatch):
+    """``unchanged_below``: tiles whose pixels stayed as at their last detector run are skipped,
+    so on a still background the detector runs far less often, yet the person who steps into a
+    tile is found in the same frame, with the same landmarks, as with every tile searched."""
+    from anthrotap.mesh import blazepose
+
+    alone = detect_people(newcomer[24:25], 30.0, DetectionConfig(tile_every=0))
+    assert alone.count[0] == 0  # the whole-frame detector alone misses them: the tiles must find them
+    runs = []
+    detect = blazepose.BlazePose.detect
+    monkeypatch.setattr(blazepose.BlazePose, "detect", lambda self, image: runs.append(1) or detect(self, image))
+    every = detect_people(newcomer, 30.0, DetectionConfig())
+    n_every = len(runs)
+    runs.clear()
+    gated = detect_people(newcomer, 30.0, DetectionConfig(unchanged_below=16))
+    assert every.count[:17].sum() == 0 and every.count.sum() >= 4  # found (at the next small-tile frame, 24)
+    np.testing.assert_array_equal(gated.count, every.count)
+    np.testing.assert_array_equal(gated.keypoints, every.keypoints)
+    assert len(runs) < 0.5 * n_every, (len(runs), n_every)
+
+
+def test_a_region_that_held_nobody_is_checked_again_once_it_changes(newcomer):
+    from anthrotap.mesh.blazepose import Roi
+    from anthrotap.mesh.detect import _Unchanged
+
+    memory = _Unchanged(16, 1.0)
+    memory.frame(newcomer[0])
+    roi = Roi(90.0, 80.0, 120.0, 0.0)  # where the person will stand
+    assert not memory.held_nobody(roi)
+    memory.nobody(roi)
+    memory.frame(newcomer[16])  # the same still background
+    assert memory.held_nobody(Roi(95.0, 78.0, 110.0, 0.1))  # near it, unchanged: not checked again
+    assert not memory.held_nobody(Roi(400.0, 80.0, 120.0, 0.0))  # elsewhere
+    memory.frame(newcomer[17])  # the person has stepped in
+    assert not memory.held_nobody(roi)
