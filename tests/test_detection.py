@@ -180,17 +180,20 @@ def test_unchanged_tiles_are_not_searched_again_and_a_newcomer_still_is(newcomer
     assert len(runs) < 0.5 * n_every, (len(runs), n_every)
 
 
-def test_a_region_that_held_nobody_is_checked_again_once_it_changes(newcomer):
-    from anthrotap.mesh.blazepose import Roi
-    from anthrotap.mesh.detect import _Unchanged
+def test_a_tile_counts_as_changed_once_someone_steps_in(newcomer):
+    """The tile signatures: a still tile stays unchanged however often it is compared (the
+    signature is kept from the last run), the tile the person steps into changes, a tile away
+    from them does not."""
+    from anthrotap.mesh.detect import _UnchangedTiles
 
-    memory = _Unchanged(16, 1.0)
-    memory.frame(newcomer[0])
-    roi = Roi(90.0, 80.0, 120.0, 0.0)  # where the person will stand
-    assert not memory.held_nobody(roi)
-    memory.nobody(roi)
-    memory.frame(newcomer[16])  # the same still background
-    assert memory.held_nobody(Roi(95.0, 78.0, 110.0, 0.1))  # near it, unchanged: not checked again
-    assert not memory.held_nobody(Roi(400.0, 80.0, 120.0, 0.0))  # elsewhere
-    memory.frame(newcomer[17])  # the person has stepped in
-    assert not memory.held_nobody(roi)
+    tiles = _UnchangedTiles(16, 1.0)
+    here, away = (0, 0, 180, 180), (460, 180, 180, 180)  # the person stands at x 60-116, y 40-121
+    tiles.frame(newcomer[0])
+    assert not tiles.unchanged(0, here)  # never run
+    tiles.ran(0, here)
+    tiles.ran(1, away)
+    for t in (1, 16):
+        tiles.frame(newcomer[t])
+        assert tiles.unchanged(0, here) and tiles.unchanged(1, away)
+    tiles.frame(newcomer[17])
+    assert not tiles.unchanged(0, here) and tiles.unchanged(1, away)

@@ -65,10 +65,8 @@ class DetectionConfig(BaseModel):
                                 "a new or lost person resets them")
     unchanged_below: float = Field(0.0, ge=0, le=255, description="LiteRT runtime: a tile whose pixels changed by less "
                                    "than this since its last detector run (the largest change of any cell's mean "
-                                   "colour, 0-255, cells of 8 working pixels) is not searched again (whoever it "
-                                   "showed then was found or refused then), and a detection on a region that held "
-                                   "nobody when last checked and has not changed since is not checked again (0: "
-                                   "every search and check runs)")
+                                   "colour, 0-255, cells of 8 working pixels) is not searched again: whoever it "
+                                   "showed then was found or refused then (0: every scheduled tile is searched)")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
@@ -312,7 +310,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
 
     records, chains, tracked = [], [], []  # per frame [(person, mask affine, pose)]; chains [(t, i)]
-    unchanged = _Unchanged(config.unchanged_below, k) if config.unchanged_below > 0 else None
+    unchanged = _UnchangedTiles(config.unchanged_below, k) if config.unchanged_below > 0 else None
     stretch = 1  # the searches' intervals are this many times the configured ones (search_backoff)
     for t in range(T):
         full = frames[t]
@@ -339,7 +337,7 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
                 if not _scheduled(t, side, side_full, config, stretch):
                     continue
                 searched = True
-                if unchanged is not None and unchanged.tile_unchanged(index, (left, top, side, side)):
+                if unchanged is not None and unchanged.unchanged(index, (left, top, side, side)):
                     continue  # as at its last run: whoever it showed then was found or refused then
                 tile = full[top:top + side, left:left + side]
                 if side > config.max_side:
@@ -347,18 +345,14 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
                 kt = side / tile.shape[1]
                 rois += [(r.scaled(kt, left, top), r.size * kt / 2.5) for r, _ in bp.detect(tile)]
                 if unchanged is not None:
-                    unchanged.tile_ran(index, (left, top, side, side))
+                    unchanged.ran(index, (left, top, side, side))
         for roi, radius in rois:
             if len(found) >= config.num_poses:
                 break
             if not is_new(roi.cx, roi.cy, radius, [f[0] for f in found]):
                 continue
-            if unchanged is not None and unchanged.held_nobody(roi):
-                continue
             pose, kk = run(full, work, roi)
             if pose is None:
-                if unchanged is not None:
-                    unchanged.nobody(roi)
                 continue
             new = in_frame(pose, kk) + (None,)
             box = keypoint_boxes(new[0][0], new[0][1])
@@ -391,26 +385,25 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
     return per_frame
 
 
-class _Unchanged:
-    """What the LiteRT pass need not search again because its pixels have not changed: per tile,
-    the pixels of its last detector run (whoever it showed then was found, and is tracked, or was
-    refused then); the ROIs on which the landmark model found nobody, with their pixels then. Pixels are compared as signatures: the region of
-    the working frame averaged over cells of about ``_CELL`` px (colour kept), and a region counts
-    as unchanged while no cell's mean moved by ``below`` or more in any channel since the stored
-    signature (which is not refreshed by a reuse, so slow drift adds up to a change).
+class _UnchangedTiles:
+    """The tiles the LiteRT pass need not search again: those whose pixels are as at their last
+    detector run (whoever the tile showed then was found, and is tracked, or was refused then;
+    the detector on the same pixels gives the same detections). Pixels are compared as
+    signatures: the tile's region of the working frame averaged over cells of ``_CELL`` px,
+    colour kept. A tile is unchanged while no cell's mean moved by ``below`` or more in any
+    channel since its last run (the signature is taken at runs only, so slow drift adds up to a
+    change and a run).
 
-    below : the change (0-255) under which a region counts as unchanged
+    below : the change (0-255) under which a tile is unchanged
     k : frame pixels per working pixel (regions are given in frame pixels)
     """
 
     _CELL = 8
-    _MAX_EMPTY = 64
 
     def __init__(self, below: float, k: float):
         self.below, self.k = float(below), float(k)
         self.work = None
         self.tiles: dict = {}  # tile index -> signature at its last run
-        self.empty: list = []  # [(roi, region, signature)]
 
     def frame(self, work: np.ndarray) -> None:
         """The next frame's working image (h, w, 3) uint8."""
@@ -427,46 +420,16 @@ class _Unchanged:
             return None
         return cv2.resize(self.work[y0:y1, x0:x1], (m, n), interpolation=cv2.INTER_AREA).astype(np.float32)
 
-    def _same(self, a, b) -> bool:
-        return a is not None and b is not None and a.shape == b.shape and float(np.abs(a - b).max()) < self.below
+    def unchanged(self, index: int, region) -> bool:
+        """Whether tile ``index`` (``region`` left, top, width, height in frame px) has the pixels
+        of its last run, within ``below``."""
+        old, now = self.tiles.get(index), self.signature(region)
+        return old is not None and now is not None and old.shape == now.shape and \
+            float(np.abs(old - now).max()) < self.below
 
-    def tile_unchanged(self, index: int, region) -> bool:
-        """Whether tile ``index``'s pixels are unchanged since its last detector run."""
-        stored = self.tiles.get(index)
-        return stored is not None and self._same(stored, self.signature(region))
-
-    def tile_ran(self, index: int, region) -> None:
+    def ran(self, index: int, region) -> None:
+        """The detector has just run on tile ``index``."""
         self.tiles[index] = self.signature(region)
-
-    @staticmethod
-    def _region(roi) -> tuple:
-        return (roi.cx - roi.size / 2, roi.cy - roi.size / 2, roi.size, roi.size)
-
-    @staticmethod
-    def _near(a, b) -> bool:
-        """Two ROIs on the same place: centres within a tenth of the side, sides within 20%."""
-        return bool(np.hypot(a.cx - b.cx, a.cy - b.cy) <= 0.1 * max(a.size, b.size) and
-                    abs(np.log(max(a.size, 1e-6) / max(b.size, 1e-6))) <= np.log(1.2))
-
-    def held_nobody(self, roi) -> bool:
-        """Whether a ROI near ``roi`` held nobody when checked, and its region is unchanged since
-        (entries whose region changed are forgotten)."""
-        keep, hit = [], False
-        for entry in self.empty:
-            old, region, sig = entry
-            same = self._same(sig, self.signature(region))
-            if same:
-                keep.append(entry)
-                hit = hit or self._near(old, roi)
-        self.empty = keep
-        return hit
-
-    def nobody(self, roi) -> None:
-        """The landmark model found nobody on ``roi`` in this frame."""
-        region = self._region(roi)
-        sig = self.signature(region)
-        if sig is not None:
-            self.empty = (self.empty + [(roi, region, sig)])[-self._MAX_EMPTY:]
 
 
 def _settle_chain(people: list, chain: list, fps: float, config: DetectionConfig) -> None:
