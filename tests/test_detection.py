@@ -165,15 +165,15 @@ def test_unchanged_tiles_are_not_searched_again_and_a_newcomer_still_is(newcomer
     tile is found in the same frame, with the same landmarks, as with every tile searched."""
     from anthrotap.mesh import blazepose
 
-    alone = detect_people(newcomer[24:25], 30.0, DetectionConfig(tile_every=0))
+    alone = detect_people(newcomer[24:25], 30.0, DetectionConfig(tile_every=0, unchanged_below=0))
     assert alone.count[0] == 0  # the whole-frame detector alone misses them: the tiles must find them
     runs = []
     detect = blazepose.BlazePose.detect
     monkeypatch.setattr(blazepose.BlazePose, "detect", lambda self, image: runs.append(1) or detect(self, image))
-    every = detect_people(newcomer, 30.0, DetectionConfig())
+    every = detect_people(newcomer, 30.0, DetectionConfig(unchanged_below=0))
     n_every = len(runs)
     runs.clear()
-    gated = detect_people(newcomer, 30.0, DetectionConfig(unchanged_below=16))
+    gated = detect_people(newcomer, 30.0, DetectionConfig())  # the default: 16
     assert every.count[:17].sum() == 0 and every.count.sum() >= 4  # found (at the next small-tile frame, 24)
     np.testing.assert_array_equal(gated.count, every.count)
     np.testing.assert_array_equal(gated.keypoints, every.keypoints)

@@ -63,10 +63,12 @@ class DetectionConfig(BaseModel):
                                 "and the tiles) find nobody new and nobody tracked is lost, their intervals double, up "
                                 "to this many times detect_every / tile_every / small_tile_every (1: fixed intervals); "
                                 "a new or lost person resets them")
-    unchanged_below: float = Field(0.0, ge=0, le=255, description="LiteRT runtime: a tile whose pixels changed by less "
-                                   "than this since its last detector run (the largest change of any cell's mean "
+    unchanged_below: float = Field(16.0, ge=0, le=255, description="LiteRT runtime: a tile whose pixels changed by "
+                                   "less than this since its last detector run (the largest change of any cell's mean "
                                    "colour, 0-255, cells of 8 working pixels) is not searched again: whoever it "
-                                   "showed then was found or refused then (0: every scheduled tile is searched)")
+                                   "showed then was found or refused then (0: every scheduled tile is searched; "
+                                   "16 against 0: the same synthetic labels, Sports2D detection x1.4 faster, "
+                                   "docs/mesh_recovery.md, '2026-12-18, afternoon')")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
