@@ -324,6 +324,8 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
             pose, kk = run(full, work, roi)
             if pose is not None and pose.presence >= config.min_tracking_confidence:
                 found.append(in_frame(pose, kk) + (chain,))
+            elif unchanged is not None:  # lost here: the tiles they were in must be searched again
+                unchanged.forget(roi.cx, roi.cy)
         found = _distinct(found)
         lost = len(found) < len(tracked)
         if lost:
@@ -394,7 +396,7 @@ class _UnchangedTiles:
     signatures: the tile's region of the working frame averaged over cells of ``_CELL`` px,
     colour kept. A tile is unchanged while no cell's mean moved by ``below`` or more in any
     channel since its last run (the signature is taken at runs only, so slow drift adds up to a
-    change and a run).
+    change and a run), and nobody tracked within it has been lost since.
 
     below : the change (0-255) under which a tile is unchanged
     k : frame pixels per working pixel (regions are given in frame pixels)
@@ -405,7 +407,7 @@ class _UnchangedTiles:
     def __init__(self, below: float, k: float):
         self.below, self.k = float(below), float(k)
         self.work = None
-        self.tiles: dict = {}  # tile index -> signature at its last run
+        self.tiles: dict = {}  # tile index -> (region, signature at its last run)
 
     def frame(self, work: np.ndarray) -> None:
         """The next frame's working image (h, w, 3) uint8."""
@@ -425,13 +427,19 @@ class _UnchangedTiles:
     def unchanged(self, index: int, region) -> bool:
         """Whether tile ``index`` (``region`` left, top, width, height in frame px) has the pixels
         of its last run, within ``below``."""
-        old, now = self.tiles.get(index), self.signature(region)
+        old, now = self.tiles.get(index, (None, None))[1], self.signature(region)
         return old is not None and now is not None and old.shape == now.shape and \
             float(np.abs(old - now).max()) < self.below
 
     def ran(self, index: int, region) -> None:
         """The detector has just run on tile ``index``."""
-        self.tiles[index] = self.signature(region)
+        self.tiles[index] = (tuple(region), self.signature(region))
+
+    def forget(self, x: float, y: float) -> None:
+        """Someone tracked at frame point (x, y) was lost: the tiles holding it count as changed
+        (whoever they showed at their last run is no longer tracked)."""
+        self.tiles = {i: (r, sig) for i, (r, sig) in self.tiles.items()
+                      if not (r[0] <= x < r[0] + r[2] and r[1] <= y < r[1] + r[3])}
 
 
 def _settle_chain(people: list, chain: list, fps: float, config: DetectionConfig) -> None:
