@@ -183,7 +183,7 @@ def test_unchanged_tiles_are_not_searched_again_and_a_newcomer_still_is(newcomer
 def test_a_tile_counts_as_changed_once_someone_steps_in(newcomer):
     """The tile signatures: a still tile stays unchanged however often it is compared (the
     signature is kept from the last run), the tile the person steps into changes, a tile away
-    from them does not."""
+    from them does not; a tile in which a tracked person was lost counts as changed."""
     from anthrotap.mesh.detect import _UnchangedTiles
 
     tiles = _UnchangedTiles(16, 1.0)
@@ -196,4 +196,9 @@ def test_a_tile_counts_as_changed_once_someone_steps_in(newcomer):
         tiles.frame(newcomer[t])
         assert tiles.unchanged(0, here) and tiles.unchanged(1, away)
     tiles.frame(newcomer[17])
+    assert not tiles.unchanged(0, here) and tiles.unchanged(1, away)
+    tiles.ran(0, here)
+    tiles.frame(newcomer[18])
+    assert tiles.unchanged(0, here)
+    tiles.forget(88.0, 80.0)  # someone tracked there was lost: their tile is searched again
     assert not tiles.unchanged(0, here) and tiles.unchanged(1, away)
