@@ -65,10 +65,10 @@ class DetectionConfig(BaseModel):
                                 "a new or lost person resets them")
     unchanged_below: float = Field(16.0, ge=0, le=255, description="LiteRT runtime: a tile whose pixels changed by "
                                    "less than this since its last detector run (the largest change of any cell's mean "
-                                   "colour, 0-255, cells of 8 working pixels) is not searched again: whoever it "
-                                   "showed then was found or refused then (0: every scheduled tile is searched; "
-                                   "16 against 0: the same synthetic labels, Sports2D detection x1.4 faster, "
-                                   "docs/mesh_recovery.md, '2026-12-18, last')")
+                                   "colour, 0-255, cells of 8 working pixels), and in which nobody tracked was lost "
+                                   "since, is not searched again: whoever it showed then was found or refused then "
+                                   "(0: every scheduled tile is searched; 16 against 0: the same synthetic labels, "
+                                   "Sports2D detection x1.3 faster, docs/mesh_recovery.md, '2026-12-18, last')")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
