@@ -186,19 +186,12 @@ def test_a_tile_counts_as_changed_once_someone_steps_in(newcomer):
     from them does not; a tile in which a tracked person was lost counts as changed."""
     from anthrotap.mesh.detect import _UnchangedTiles
 
-    tiles = _UnchangedTiles(16, 1.0)
-    here, away = (0, 0, 180, 180), (460, 180, 180, 180)  # the person stands at x 60-116, y 40-121
-    tiles.frame(newcomer[0])
-    assert not tiles.unchanged(0, here)  # never run
-    tiles.ran(0, here)
-    tiles.ran(1, away)
+    here, away = (0, 0, 180), (460, 180, 180)  # the person stands at x 60-116, y 40-121
+    tiles = _UnchangedTiles(16, 1.0, [here, away])
+    assert tiles.needs_search(0, newcomer[0]) and tiles.needs_search(1, newcomer[0])  # never run: searched
     for t in (1, 16):
-        tiles.frame(newcomer[t])
-        assert tiles.unchanged(0, here) and tiles.unchanged(1, away)
-    tiles.frame(newcomer[17])
-    assert not tiles.unchanged(0, here) and tiles.unchanged(1, away)
-    tiles.ran(0, here)
-    tiles.frame(newcomer[18])
-    assert tiles.unchanged(0, here)
+        assert not tiles.needs_search(0, newcomer[t]) and not tiles.needs_search(1, newcomer[t])
+    assert tiles.needs_search(0, newcomer[17]) and not tiles.needs_search(1, newcomer[17])
+    assert not tiles.needs_search(0, newcomer[18])  # searched at 17: as at that run
     tiles.forget(88.0, 80.0)  # someone tracked there was lost: their tile is searched again
-    assert not tiles.unchanged(0, here) and tiles.unchanged(1, away)
+    assert tiles.needs_search(0, newcomer[18]) and not tiles.needs_search(1, newcomer[18])

@@ -312,13 +312,11 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
 
     records, chains, tracked = [], [], []  # per frame [(person, mask affine, pose)]; chains [(t, i)]
-    unchanged = _UnchangedTiles(config.unchanged_below, k) if config.unchanged_below > 0 else None
+    unchanged = _UnchangedTiles(config.unchanged_below, k, tiles) if config.unchanged_below > 0 else None
     stretch = 1  # the searches' intervals are this many times the configured ones (search_backoff)
     for t in range(T):
         full = frames[t]
         work = full if scale == 1.0 else cv2.resize(full, size, interpolation=cv2.INTER_AREA)
-        if unchanged is not None:
-            unchanged.frame(work)
         found = []  # (person, next roi, mask affine, pose, chain id or None)
         for roi, chain in tracked:
             pose, kk = run(full, work, roi)
@@ -341,15 +339,13 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
                 if not _scheduled(t, side, side_full, config, stretch):
                     continue
                 searched = True
-                if unchanged is not None and unchanged.unchanged(index, (left, top, side, side)):
+                if unchanged is not None and not unchanged.needs_search(index, work):
                     continue  # as at its last run: whoever it showed then was found or refused then
                 tile = full[top:top + side, left:left + side]
                 if side > config.max_side:
                     tile = cv2.resize(tile, (config.max_side, config.max_side), interpolation=cv2.INTER_AREA)
                 kt = side / tile.shape[1]
                 rois += [(r.scaled(kt, left, top), r.size * kt / 2.5) for r, _ in bp.detect(tile)]
-                if unchanged is not None:
-                    unchanged.ran(index, (left, top, side, side))
         for roi, radius in rois:
             if len(found) >= config.num_poses:
                 break
@@ -399,47 +395,44 @@ class _UnchangedTiles:
     change and a run), and nobody tracked within it has been lost since.
 
     below : the change (0-255) under which a tile is unchanged
-    k : frame pixels per working pixel (regions are given in frame pixels)
+    k : frame pixels per working pixel
+    tiles : [(left, top, side)] the tiles, frame px (:func:`_tile_windows`)
     """
 
     _CELL = 8
 
-    def __init__(self, below: float, k: float):
-        self.below, self.k = float(below), float(k)
-        self.work = None
-        self.tiles: dict = {}  # tile index -> (region, signature at its last run)
+    def __init__(self, below: float, k: float, tiles):
+        self.below, self.k, self.regions = float(below), float(k), list(tiles)
+        self.signatures: dict = {}  # tile index -> signature at its last run
 
-    def frame(self, work: np.ndarray) -> None:
-        """The next frame's working image (h, w, 3) uint8."""
-        self.work = work
-
-    def signature(self, region) -> np.ndarray | None:
-        """(n, m, 3) float32 cell means of ``region`` (left, top, width, height; frame px) in the
-        working frame, or None when it is under two cells wide or high."""
-        h, w = self.work.shape[:2]
-        x0, y0 = max(0, int(region[0] / self.k)), max(0, int(region[1] / self.k))
-        x1, y1 = min(w, int(np.ceil((region[0] + region[2]) / self.k))), min(h, int(np.ceil((region[1] + region[3]) / self.k)))
+    def _signature(self, index: int, work: np.ndarray) -> np.ndarray | None:
+        """(n, m, 3) float32 cell means of tile ``index`` in the working frame ``work`` (h, w, 3),
+        or None when it is under two cells wide or high."""
+        left, top, side = self.regions[index]
+        h, w = work.shape[:2]
+        x0, y0 = max(0, int(left / self.k)), max(0, int(top / self.k))
+        x1, y1 = min(w, int(np.ceil((left + side) / self.k))), min(h, int(np.ceil((top + side) / self.k)))
         n, m = (y1 - y0) // self._CELL, (x1 - x0) // self._CELL
         if n < 2 or m < 2:
             return None
-        return cv2.resize(self.work[y0:y1, x0:x1], (m, n), interpolation=cv2.INTER_AREA).astype(np.float32)
+        return cv2.resize(work[y0:y1, x0:x1], (m, n), interpolation=cv2.INTER_AREA).astype(np.float32)
 
-    def unchanged(self, index: int, region) -> bool:
-        """Whether tile ``index`` (``region`` left, top, width, height in frame px) has the pixels
-        of its last run, within ``below``."""
-        old, now = self.tiles.get(index, (None, None))[1], self.signature(region)
-        return old is not None and now is not None and old.shape == now.shape and \
-            float(np.abs(old - now).max()) < self.below
-
-    def ran(self, index: int, region) -> None:
-        """The detector has just run on tile ``index``."""
-        self.tiles[index] = (tuple(region), self.signature(region))
+    def needs_search(self, index: int, work: np.ndarray) -> bool:
+        """Whether tile ``index`` must be searched in the working frame ``work``: it was never
+        searched, a tracked person was lost in it, or its pixels changed since its last run. When
+        it must, the caller runs the detector on it now, and its signature is kept as the run's."""
+        old, now = self.signatures.get(index), self._signature(index, work)
+        if old is not None and now is not None and float(np.abs(old - now).max()) < self.below:
+            return False
+        self.signatures[index] = now
+        return True
 
     def forget(self, x: float, y: float) -> None:
         """Someone tracked at frame point (x, y) was lost: the tiles holding it count as changed
         (whoever they showed at their last run is no longer tracked)."""
-        self.tiles = {i: (r, sig) for i, (r, sig) in self.tiles.items()
-                      if not (r[0] <= x < r[0] + r[2] and r[1] <= y < r[1] + r[3])}
+        for index, (left, top, side) in enumerate(self.regions):
+            if left <= x < left + side and top <= y < top + side:
+                self.signatures.pop(index, None)
 
 
 def _settle_chain(people: list, chain: list, fps: float, config: DetectionConfig) -> None:
