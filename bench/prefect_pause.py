@@ -34,19 +34,17 @@ def count_replies(counter: Counter) -> None:
 
     sync_send, async_send = httpx.Client.send, httpx.AsyncClient.send
 
-    def send(self, request, *args, **kwargs):
-        reply = sync_send(self, request, *args, **kwargs)
+    def note(request, reply):
         counter["requests"] += 1
         if reply.status_code == 503:
             counter[f"503 {request.method} {request.url.path}"] += 1
         return reply
 
+    def send(self, request, *args, **kwargs):
+        return note(request, sync_send(self, request, *args, **kwargs))
+
     async def asend(self, request, *args, **kwargs):
-        reply = await async_send(self, request, *args, **kwargs)
-        counter["requests"] += 1
-        if reply.status_code == 503:
-            counter[f"503 {request.method} {request.url.path}"] += 1
-        return reply
+        return note(request, await async_send(self, request, *args, **kwargs))
 
     httpx.Client.send, httpx.AsyncClient.send = send, asend
 
