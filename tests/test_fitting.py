@@ -6,7 +6,7 @@ import torch
 
 from anthrotap.mesh.keypoints import KeypointModel
 from anthrotap.camera import project
-from anthrotap.mesh.fit import FitConfig, fit_people
+from anthrotap.mesh.fit import FitConfig, fit_people, unexplained_tracks
 from anthrotap.mesh.landmarks import (BLAZEPOSE_NAMES, BLAZEPOSE_OFFSETS_M, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP,
                                       COCO_NAMES, FIT_NAMES)
 from anthrotap.synth import SceneConfig, generate_scene
@@ -346,3 +346,26 @@ def test_smoothing_follows_the_frame_rate():
     assert plain.at_rate(10.0) is plain and plain.at_rate(60.0) is plain
     with pytest.raises(ValueError):
         FitConfig(smoothing_fps=0)
+
+
+def test_a_track_no_body_explains_is_told_apart_from_people(body, keypoint_model):
+    """Two rendered people's exact keypoints and a third track with person 0's keypoints in the
+    same places but under the wrong names (a fixed shuffle: a 'person' whose knees are where the
+    shoulders are, as BlazePose's landmarks on a tree trunk or beside someone): the fit explains
+    the people, not the third track, which ``unexplained_tracks`` names at the default threshold."""
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=12, seed=4), body)
+    P, T = scene.vertices.shape[:2]
+    k3 = np.stack([keypoint_model.from_vertices(scene.vertices[p]) for p in range(P)])
+    shuffle = np.random.default_rng(3).permutation(len(FIT_NAMES))
+    k3 = np.concatenate([k3, k3[:1, :, shuffle]])
+    k2, _ = project(k3, scene.intrinsics)
+    world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
+    conf = np.ones(k2.shape[:3], np.float32)
+    observed = np.ones((P + 1, T), bool)
+    fit = fit_people(k2, conf, world, observed, observed, scene.intrinsics, body)
+    median = np.nanmedian(fit.relative_residual, 1)
+    assert median[:2].max() < 0.02 and median[2] > 0.08, median  # measured 0.007, 0.009 and 0.25
+    assert unexplained_tracks(fit, observed, FitConfig().max_track_residual).tolist() == [False, False, True]
+    assert not unexplained_tracks(fit, observed, None).any()
+    # only observed frames count: a track observed nowhere has no residual and is not named
+    assert unexplained_tracks(fit, np.zeros_like(observed), 0.05).tolist() == [False, False, False]

@@ -41,7 +41,7 @@ from .keypoints import KeypointModel
 from ..camera import Intrinsics
 from .landmarks import BLAZEPOSE_OFFSETS_M, FIT_NAMES
 
-__all__ = ["FitConfig", "BodyFit", "fit_people", "POSE_STD"]
+__all__ = ["FitConfig", "BodyFit", "fit_people", "unexplained_tracks", "POSE_STD"]
 
 
 #: Standard deviation (rad) of the pose prior per optimised bone; other bones stay at rest.
@@ -82,6 +82,11 @@ class FitConfig(BaseModel):
     min_keypoints: int = Field(6, ge=1, description="frames with fewer confident keypoints are flagged")
     min_confidence: float = Field(0.5, ge=0, le=1, description="confident keypoint threshold (counts, residuals)")
     max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")
+    max_track_residual: float | None = Field(
+        0.05, gt=0, description="a track whose median relative residual over its observed frames exceeds this is "
+        "dropped as a whole (not a body: landmarks on foliage, a trunk, beside a person); None keeps every track. "
+        "Tracks of rendered and real people measure 0.013-0.035, such tracks 0.058-0.094 (docs/mesh_recovery.md, "
+        "'2026-12-18, tracks no body explains')", examples=[None, 0.08])
     batch_people: int = Field(8, ge=1, description="tracks optimised together")
     keypoint_offsets: tuple[str, ...] = Field(
         (), description="keypoints fitted where BlazePose puts them on a body rather than where Anny's COCO regressor "
@@ -119,6 +124,21 @@ class BodyFit:
     flagged: np.ndarray  #: (P, T) bool, fitted frame rejected (too few keypoints or large residual)
     residual_px: np.ndarray  #: (P, T) float32 mean 2D error of confident keypoints (NaN where unobserved)
     relative_residual: np.ndarray  #: (P, T) float32 residual_px / box height
+
+
+def unexplained_tracks(fit: BodyFit, observed, max_residual: float | None) -> np.ndarray:
+    """(P,) bool: the tracks no body explains, i.e. whose median ``relative_residual`` over their
+    observed frames (P, T) exceeds ``max_residual`` (None: none). A track without a residual
+    (no confident keypoints) is not one of them."""
+    observed = np.asarray(observed, bool)
+    out = np.zeros(observed.shape[0], bool)
+    if max_residual is None:
+        return out
+    for p in range(observed.shape[0]):
+        r = fit.relative_residual[p][observed[p]]
+        r = r[np.isfinite(r)]
+        out[p] = len(r) > 0 and float(np.median(r)) > max_residual
+    return out
 
 
 def _rot_y(angle: float) -> np.ndarray:

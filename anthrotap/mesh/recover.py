@@ -12,7 +12,7 @@ Backends (``MeshRecoveryConfig.backend``):
   (:func:`anthrotap.synth.oracle_meshes`), for benchmarks; pass the scene to :func:`recover_meshes`.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Literal
 
@@ -24,7 +24,7 @@ from ..body import BodyModel, load_body_model
 from ..camera import Intrinsics
 from .detect import DetectionConfig, Detections, detect_people
 from ..errors import InputError
-from .fit import BodyFit, FitConfig, fit_people
+from .fit import BodyFit, FitConfig, fit_people, unexplained_tracks
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
 from .orientation import OrientationConfig, repair_left_right
@@ -222,7 +222,13 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
                      tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body,
                      config.fitting.at_rate(fps), silhouettes, config.silhouette)
-    stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats, "orientation": orientation_stats,
+    unexplained = unexplained_tracks(fit, tracks.observed, config.fitting.max_track_residual)
+    if unexplained.any():  # tracks no body explains: not people (foliage, a trunk, beside someone)
+        keep = ~unexplained
+        tracks = PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep],
+                              tracks.observed[keep], tracks.bridged[keep])
+        fit = BodyFit(**{f.name: getattr(fit, f.name)[keep] for f in fields(BodyFit)})
+    stats = {"unexplained_tracks": int(unexplained.sum()), "detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats, "orientation": orientation_stats,
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),
              "silhouette_frames": int(silhouettes.ok.sum()) if silhouettes is not None else 0}
     return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
