@@ -66,6 +66,13 @@ class KeypointModel:
         self._entry_bone = bone_idx[used]
         self._entry_weight = weights[:, self.support][:, self._entry_vertex] * bone_w[used][None]  # (K, M)
         self._n_bones = body.n_bones
+        # the same sum as one sparse (K J, Vs) matrix: row k J + j, column v holds W_kv A_vj (a few
+        # per cent of its entries are non-zero); c = this matrix times the rest vertices [r_v; 1]
+        k_of, m_of = self._entry_weight.nonzero(as_tuple=True)
+        self._coefficient_matrix = torch.sparse_coo_tensor(
+            torch.stack([k_of * self._n_bones + self._entry_bone[m_of], self._entry_vertex[m_of]]),
+            self._entry_weight[k_of, m_of], (len(self.names) * self._n_bones, len(self.support)),
+            check_invariants=True).coalesce()
         self._regressor_weights = weights
         self.active_bones = None if active_bones is None else tuple(int(b) for b in active_bones)
         self._offsets = None
@@ -166,11 +173,11 @@ class KeypointModel:
         S = phenotype.shape[0]
         rest = self.rest_model(phenotype) if rest is None else rest
         verts = rest["rest_vertices"][:, self.support]
-        homogeneous = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)
-        # c[s, k, j] = sum over entries (v, j, w) of W[k, v] w [r_v; 1]
-        contrib = self._entry_weight[None, :, :, None] * homogeneous[:, self._entry_vertex][:, None]  # (S, K, M, 4)
-        coeffs = torch.zeros(S, self.n_keypoints, self._n_bones, 4, dtype=contrib.dtype)
-        coeffs = coeffs.index_add(2, self._entry_bone, contrib)
+        homogeneous = torch.cat([verts, torch.ones_like(verts[..., :1])], -1)  # (S, Vs, 4)
+        # c[s, k, j] = sum_v W[k, v] A[v, j] [r_v; 1]: one sparse product for every shape at once
+        Vs = homogeneous.shape[1]
+        coeffs = torch.sparse.mm(self._coefficient_matrix, homogeneous.permute(1, 0, 2).reshape(Vs, S * 4))
+        coeffs = coeffs.reshape(self.n_keypoints, self._n_bones, S, 4).permute(2, 0, 1, 3)
         if self._offsets is not None:
             coeffs = coeffs + self._offsets
         if self.active_bones is None:
