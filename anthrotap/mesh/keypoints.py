@@ -3,8 +3,10 @@
 Anny's keypoint regressor is a fixed linear combination of vertices, k = sum_v W_kv x_v, and
 linear blend skinning moves each vertex by a weighted sum of bone transforms,
 x_v = sum_j A_vj T_j [r_v; 1]. So k = sum_j T_j c_kj with c_kj = sum_v W_kv A_vj [r_v; 1]:
-per shape, the (K, J, 4) coefficients c are computed once from the few hundred rest vertices the
-regressor touches, and each pose needs only the bone transforms. The fitting loop uses this.
+per shape, the (K, J, 4) coefficients c are computed once from the rest vertices the regressor
+touches (8,519 for the 21 fitted keypoints; c is one sparse (K J, V) matrix of the W_kv A_vj, about
+38,000 entries, times those vertices), and each pose needs only the bone transforms. The fitting
+loop uses this.
 
 **Pruned chain** (``active_bones``): the fit poses 35 of Anny's 104 bones; the others stay at their
 reference pose. A bone j that is not posed moves rigidly with its nearest posed ancestor a (or the
