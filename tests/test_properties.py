@@ -1,7 +1,7 @@
 """Property tests (hypothesis) of the algorithms: invariances and the filter's guarantees."""
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from anthrotap.filtering import FilterParams, filter_tracks
@@ -93,6 +93,12 @@ def _box(centre, size):
 @settings(max_examples=30, deadline=None)
 @given(st.floats(-1, 1), st.floats(-1, 1), st.floats(2, 6), st.floats(-3, 3), st.floats(-3, 3), st.floats(2, 8))
 def test_a_mesh_alone_in_the_scene_depends_only_on_itself(x, y, z, ox, oy, oz):
+    # not where a side face's plane passes through the camera centre (x = +-0.3, y = +-0.4): the
+    # rays to its corners then lie in the face's plane, and Embree's float32 answer for such a
+    # ray changes with the rest of the scene (x = -0.3: the two far corners at x = 0 hidden
+    # alone, shown beside a box 40 m away). The float64 torch backend hides them both ways, and
+    # moving the box by 1e-6 m along x ends the disagreement (measured).
+    assume(min(abs(x - 0.3), abs(x + 0.3), abs(y - 0.4), abs(y + 0.4)) > 1e-6)
     verts, faces = _box((x, y, z), (0.6, 0.8, 0.5))
     alone = visible(verts[None], faces)[0]
     other, _ = _box((ox, oy, oz), (0.5, 0.5, 0.5))
