@@ -85,7 +85,7 @@ class FitConfig(BaseModel):
     max_track_residual: float | None = Field(
         0.05, gt=0, description="a track whose median relative residual over its observed frames exceeds this is "
         "dropped as a whole (not a body: landmarks on foliage, a trunk, beside a person); None keeps every track. "
-        "Tracks of rendered and real people measure 0.013-0.035, such tracks 0.058-0.094 (docs/mesh_recovery.md, "
+        "Tracks of rendered and real people measure 0.012-0.035, tracks on things 0.058-0.215 (docs/mesh_recovery.md, "
         "'2026-12-18, tracks no body explains')", examples=[None, 0.08])
     batch_people: int = Field(8, ge=1, description="tracks optimised together")
     keypoint_offsets: tuple[str, ...] = Field(

@@ -228,7 +228,8 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
         tracks = PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep],
                               tracks.observed[keep], tracks.bridged[keep])
         fit = BodyFit(**{f.name: getattr(fit, f.name)[keep] for f in fields(BodyFit)})
-    stats = {"unexplained_tracks": int(unexplained.sum()), "detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats, "orientation": orientation_stats,
+    stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats,
+             "orientation": orientation_stats, "unexplained_tracks": int(unexplained.sum()),
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),
              "silhouette_frames": int(silhouettes.ok.sum()) if silhouettes is not None else 0}
     return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
