@@ -64,16 +64,16 @@ class KeypointModel:
         bone_idx = model.vertex_bone_indices[self.support]  # (Vs, slots)
         bone_w = model.vertex_bone_weights[self.support].to(torch.float32)
         used = bone_w != 0
-        self._entry_vertex = torch.arange(len(self.support)).unsqueeze(1).expand_as(bone_idx)[used]
-        self._entry_bone = bone_idx[used]
-        self._entry_weight = weights[:, self.support][:, self._entry_vertex] * bone_w[used][None]  # (K, M)
+        entry_vertex = torch.arange(len(self.support)).unsqueeze(1).expand_as(bone_idx)[used]
+        entry_bone = bone_idx[used]
+        entry_weight = weights[:, self.support][:, entry_vertex] * bone_w[used][None]  # (K, M)
         self._n_bones = body.n_bones
-        # the same sum as one sparse (K J, Vs) matrix: row k J + j, column v holds W_kv A_vj (a few
-        # per cent of its entries are non-zero); c = this matrix times the rest vertices [r_v; 1]
-        k_of, m_of = self._entry_weight.nonzero(as_tuple=True)
+        # the sum as one sparse (K J, Vs) matrix: row k J + j, column v holds W_kv A_vj (a few per
+        # cent of its entries are non-zero); c = this matrix times the rest vertices [r_v; 1]
+        k_of, m_of = entry_weight.nonzero(as_tuple=True)
         self._coefficient_matrix = torch.sparse_coo_tensor(
-            torch.stack([k_of * self._n_bones + self._entry_bone[m_of], self._entry_vertex[m_of]]),
-            self._entry_weight[k_of, m_of], (len(self.names) * self._n_bones, len(self.support)),
+            torch.stack([k_of * self._n_bones + entry_bone[m_of], entry_vertex[m_of]]),
+            entry_weight[k_of, m_of], (len(self.names) * self._n_bones, len(self.support)),
             check_invariants=True).coalesce()
         self._regressor_weights = weights
         self.active_bones = None if active_bones is None else tuple(int(b) for b in active_bones)
@@ -94,7 +94,7 @@ class KeypointModel:
     def _dominant_bones(self) -> torch.Tensor:
         """(K,) the bone with most of each keypoint's skinning weight (regressor weight x skinning weight;
         the same for every shape)."""
-        weight = torch.zeros(self.n_keypoints, self._n_bones).index_add(1, self._entry_bone, self._entry_weight)
+        weight = torch.sparse.sum(self._coefficient_matrix, dim=1).to_dense().reshape(self.n_keypoints, self._n_bones)
         return weight.argmax(1)
 
     @classmethod

@@ -224,10 +224,8 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
                      config.fitting.at_rate(fps), silhouettes, config.silhouette)
     unexplained = unexplained_tracks(fit, tracks.observed, config.fitting.max_track_residual)
     if unexplained.any():  # tracks no body explains: not people (foliage, a trunk, beside someone)
-        keep = ~unexplained
-        tracks = PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep],
-                              tracks.observed[keep], tracks.bridged[keep])
-        fit = BodyFit(**{f.name: getattr(fit, f.name)[keep] for f in fields(BodyFit)})
+        tracks = tracks.select(~unexplained)
+        fit = BodyFit(**{f.name: getattr(fit, f.name)[~unexplained] for f in fields(BodyFit)})
     stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats,
              "orientation": orientation_stats, "unexplained_tracks": int(unexplained.sum()),
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),

@@ -59,6 +59,11 @@ class PersonTracks:
         """(P, T) bool: observed or bridged."""
         return self.observed | self.bridged
 
+    def select(self, keep) -> "PersonTracks":
+        """The tracks where ``keep`` (P,) bool is True, in order."""
+        return PersonTracks(self.keypoints[keep], self.confidence[keep], self.world[keep], self.observed[keep],
+                            self.bridged[keep])
+
 
 def _pair_cost(pred_kp, pred_ok, pred_box, det_kp, det_ok, det_box, iou_weight, with_mirrored: bool = False):
     """(A, B) cost between A predicted people and B detections (and, if ``with_mirrored``, an
@@ -205,5 +210,4 @@ def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: floa
         with np.errstate(all="ignore"):
             median = np.array([np.nanmedian(h) if np.isfinite(h).any() else 0.0 for h in heights])
         keep &= median >= min_height_px
-    return PersonTracks(tracks.keypoints[keep], tracks.confidence[keep], tracks.world[keep], tracks.observed[keep],
-                        tracks.bridged[keep])
+    return tracks.select(keep)
