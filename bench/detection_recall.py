@@ -8,6 +8,7 @@ renderer shows (the 300 vertices per person bench/mesh_recovery.py tracks; depth
 person alone shows about half, the rest faces away). Tells detection misses from occlusion.
 
     .venv/bin/python bench/detection_recall.py [--scene "crowd 6 line-up"] [--fps 30] [--frames 60] [--detection JSON]
+        [--style face]
 """
 
 import argparse
@@ -31,10 +32,11 @@ from bench.mesh_recovery import SCENES  # noqa: E402
 BINS = ((0.0, 0.15), (0.15, 0.3), (0.3, 0.4), (0.4, 1.01))
 
 
-def detection_recall(scene_name: str, fps: float, frames: int, config: DetectionConfig | None = None) -> dict:
+def detection_recall(scene_name: str, fps: float, frames: int, config: DetectionConfig | None = None,
+                     style: str = "person") -> dict:
     body = load_body_model()
     scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **SCENES[scene_name]), body)
-    video = render_scene(scene, body.rest_vertices, style="person")
+    video = render_scene(scene, body.rest_vertices, style=style)
     P, T, V = scene.vertices.shape[:3]
     ids = sample_track_vertices(body.rest_vertices, TrackConfig(vertices_per_person=300))  # as bench/mesh_recovery.py
     truth = rendered_truth(scene, ids)
@@ -73,8 +75,11 @@ def main():
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--detection", type=json.loads, default={},
                         help='DetectionConfig fields, as JSON: \'{"min_detection_confidence": 0.5}\'')
+    parser.add_argument("--style", default="person", choices=["person", "face"],
+                        help="render style (anthrotap.synth.render.STYLES): 'face' adds hair, eyes, brows and a mouth")
     args = parser.parse_args()
-    print(json.dumps(detection_recall(args.scene, args.fps, args.frames, DetectionConfig(**args.detection)), indent=1))
+    print(json.dumps(detection_recall(args.scene, args.fps, args.frames, DetectionConfig(**args.detection), args.style),
+                     indent=1))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Mesh-recovery benchmark: the default backend (BlazePose + tracking + Anny fitting) measured on
 rendered synthetic scenes against exact ground truth and on the real Sports2D clip.
 
-Synthetic ("person" render style, so that the detector fires; at 30 and 10 fps; people who cross,
+Synthetic ("person" render style, so that the detector fires, or with ``--style face`` the same
+with hair and a face painted on; at 30 and 10 fps; people who cross,
 are hidden, leave and return, or are small in a crowd; truth from the renderer's depth and
 face-id buffers): people meshed / in view, identity switches, tracks per person, mirrored fits,
 vertex reprojection error at the 256-px scale, and the label-quality figures after filtering
@@ -11,7 +12,7 @@ overlay video. Speed: detection frames/s and fitting person-frames/s at 640x360,
 
     .venv/bin/python bench/mesh_recovery.py [--part synthetic real speed referee calls] [--fps 30 10] [--scenes ...]
         [--frames 60] [--json out.json] [--out outputs/bench_mesh] [--detection JSON]
-        [--seed-offsets 0 1 2]
+        [--seed-offsets 0 1 2] [--style face]
 """
 
 import argparse
@@ -43,11 +44,11 @@ SCENES = {"1p": dict(n_people=1, seed=2), "2p crossing": dict(n_people=2, seed=7
           "crowd 6 line-up": dict(n_people=6, seed=5, depth_range_m=(9.0, 16.0), start_spread=0.9)}
 
 
-def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig):
+def synthetic(body, name, scene_kw, frames, fps, ids, config: MeshRecoveryConfig, style: str = "person"):
     """One scene through the stage (``recover_meshes``) and the rest of the pipeline, judged by
     the renderer (:mod:`anthrotap.synth.referee`)."""
     scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **scene_kw), body)
-    video = render_scene(scene, body.rest_vertices, style="person")
+    video = render_scene(scene, body.rest_vertices, style=style)
     t0 = time.perf_counter()
     meshes = recover_meshes(video, fps, config, scene.intrinsics, body)
     t_mesh = time.perf_counter() - t0
@@ -268,6 +269,9 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--runtime", choices=["litert", "mediapipe"], default="litert",
                         help="BlazePose runtime for the synthetic and real parts (DetectionConfig.runtime)")
+    parser.add_argument("--style", default="person", choices=["person", "face"],
+                        help="render style of the synthetic scenes (anthrotap.synth.render.STYLES): 'face' adds hair, "
+                             "eyes, brows and a mouth to the 'person' style")
     parser.add_argument("--seed-offsets", type=int, nargs="+", default=[0],
                         help="run each synthetic scene with its seed plus each of these (e.g. 0 1 2: three "
                              "seeds) and print the means; single 60-frame scenes move a lot with small changes")
@@ -291,10 +295,10 @@ def main():
                 for offset in args.seed_offsets:
                     kw = dict(SCENES[name], seed=SCENES[name]["seed"] + offset)
                     label = name if offset == 0 else f"{name} (seed {kw['seed']})"
-                    rows.append(synthetic(body, label, kw, args.frames, fps, ids, mesh_config))
+                    rows.append(synthetic(body, label, kw, args.frames, fps, ids, mesh_config, args.style))
                     print(f"{label} at {fps:g} fps: "
                           f"{json.dumps({k: v for k, v in rows[-1].items() if k not in ('fit', 'oracle')})}", flush=True)
-        print(f"\nSynthetic scenes ({args.frames} frames, 640x360, 'person' style; label figures after filtering; "
+        print(f"\nSynthetic scenes ({args.frames} frames, 640x360, '{args.style}' style; label figures after filtering; "
               "truth from the renderer):\n")
         print_synthetic(rows)
         if len(args.seed_offsets) > 1:

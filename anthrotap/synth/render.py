@@ -15,7 +15,7 @@ import numpy as np
 
 from .scene import SyntheticScene, transform_points
 
-__all__ = ["render_scene", "SceneRenderer"]
+__all__ = ["render_scene", "SceneRenderer", "face_paint"]
 
 _VERTEX_SHADER = """
 #version 330
@@ -24,7 +24,9 @@ uniform vec2 wh;     // render target width, height
 uniform vec2 nf;     // near, far (metres)
 in vec3 in_pos;      // camera frame: x right, y down, z forward
 in vec3 in_tex;      // object coordinates for the texture
+in vec4 in_paint;    // painted colour (rgb) and its weight (a): face and hair of the "face" style
 out vec3 v_tex;
+out vec4 v_paint;
 out vec3 v_cam;
 void main() {
     float z = in_pos.z;
@@ -34,6 +36,7 @@ void main() {
     float zndc = (f + n) / (f - n) - 2.0 * f * n / ((f - n) * z);
     gl_Position = vec4((2.0 * (u + 0.5) / wh.x - 1.0) * z, (1.0 - 2.0 * (v + 0.5) / wh.y) * z, zndc * z, z);
     v_tex = in_tex;
+    v_paint = in_paint;
     v_cam = in_pos;
 }
 """
@@ -45,6 +48,7 @@ uniform float freq;
 uniform float contrast;  // 1: full two-colour texture (for flow); low: near-uniform skin (for detectors)
 uniform float lighting;  // weight of the view-angle shading
 in vec3 v_tex;
+in vec4 v_paint;
 in vec3 v_cam;
 out vec4 f_col;
 float hash(vec3 p) { p = fract(p * 0.3183099 + 0.1); p *= 17.0; return fract(p.x * p.y * p.z * (p.x + p.y + p.z)); }
@@ -61,6 +65,7 @@ void main() {
     vec3 other = vec3(1.0) - tint;
     vec3 textured = mix(tint, other, smoothstep(0.35, 0.65, pattern)) * (0.55 + 0.9 * pattern);
     vec3 col = mix(tint * (0.9 + 0.2 * pattern), textured, contrast);
+    col = mix(col, v_paint.rgb * (0.9 + 0.2 * pattern), clamp(v_paint.a, 0.0, 1.0));
     f_col = vec4(clamp(col * shade, 0.0, 1.0), 1.0);
 }
 """
@@ -71,9 +76,32 @@ BODY_TEXTURE_FREQ = 28.0
 SCENE_TEXTURE_FREQ = 6.0
 #: Render styles: (body texture contrast, scene texture contrast, lighting weight). "texture" gives
 #: optical flow strong features; "person" looks more like people (near-uniform skin tones, softer
-#: background, stronger shading), so that person detectors fire on it.
-STYLES = {"texture": (1.0, 1.0, 0.25), "person": (0.12, 0.35, 0.6)}
+#: background, stronger shading), so that person detectors fire on it; "face" is "person" with
+#: hair, eyes, brows and a mouth painted on the head (:func:`face_paint`), so that the front of a
+#: head looks unlike its back (BlazePose takes a faceless back view for a front view).
+STYLES = {"texture": (1.0, 1.0, 0.25), "person": (0.12, 0.35, 0.6), "face": (0.12, 0.35, 0.6)}
 SKIN_TINTS = np.array([[0.87, 0.67, 0.55], [0.55, 0.38, 0.28], [0.95, 0.78, 0.66], [0.72, 0.52, 0.40]])
+
+
+def face_paint(rest_vertices: np.ndarray) -> np.ndarray:
+    """(V, 4) painted colour and weight per vertex of the body model's rest mesh (Anny: metres,
+    y down, the face towards -z, +x the person's left): hair over the top and back of the head,
+    eyes, brows and a mouth on the front, so that the front of a head looks unlike its back."""
+    v = np.asarray(rest_vertices, np.float64)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    out = np.zeros((len(v), 4), np.float32)
+    head = (y < -0.565) & (np.abs(x) < 0.12)
+    hair = head & ((y < -0.688) | ((z > -0.075) & (y < -0.60)))
+    out[hair] = (0.16, 0.11, 0.08, 1.0)
+    front = head & (z < -0.09)
+    for side in (-1, 1):
+        eye = front & (np.hypot(x - side * 0.031, y + 0.651) < 0.0125)
+        out[eye] = (0.08, 0.07, 0.07, 1.0)
+        brow = front & (np.abs(y + 0.673) < 0.005) & (np.abs(x - side * 0.031) < 0.02)
+        out[brow] = (0.16, 0.11, 0.08, 1.0)
+    mouth = front & (np.abs(y + 0.592) < 0.006) & (np.abs(x) < 0.021)
+    out[mouth] = (0.55, 0.22, 0.22, 1.0)
+    return out
 
 
 @functools.lru_cache(maxsize=1)
@@ -108,18 +136,23 @@ class SceneRenderer:
         self._moderngl = moderngl
         faces = np.ascontiguousarray(scene.faces, np.int32)
         self.people = []
+        paint = face_paint(rest_vertices) if style == "face" else None
         for p in range(scene.vertices.shape[0]):
             offset = np.float32(p * 7.31)  # distinct texture per person
-            self.people.append(self._mesh(scene.vertices[p, 0], rest_vertices + offset, faces))
+            self.people.append(self._mesh(scene.vertices[p, 0], rest_vertices + offset, faces, paint))
         self.static = []
         for mesh in scene.occluders + ([scene.background] if scene.background is not None else []):
             self.static.append((mesh, self._mesh(mesh.vertices, mesh.vertices, mesh.faces.astype(np.int32))))
 
-    def _mesh(self, positions, texcoords, faces):
+    def _mesh(self, positions, texcoords, faces, paint=None):
         pos = self.ctx.buffer(np.ascontiguousarray(positions, np.float32).tobytes(), dynamic=True)
         tex = self.ctx.buffer(np.ascontiguousarray(texcoords, np.float32).tobytes())
+        if paint is None:
+            paint = np.zeros((len(positions), 4), np.float32)
+        col = self.ctx.buffer(np.ascontiguousarray(paint, np.float32).tobytes())
         ibo = self.ctx.buffer(np.ascontiguousarray(faces, np.int32).tobytes())
-        vao = self.ctx.vertex_array(self.prog, [(pos, "3f", "in_pos"), (tex, "3f", "in_tex")], index_buffer=ibo)
+        vao = self.ctx.vertex_array(self.prog, [(pos, "3f", "in_pos"), (tex, "3f", "in_tex"), (col, "4f", "in_paint")],
+                                    index_buffer=ibo)
         return pos, vao
 
     def render(self, t: int) -> np.ndarray:
@@ -165,7 +198,8 @@ def render_scene(scene: SyntheticScene, rest_vertices: np.ndarray, supersample: 
     scene : SyntheticScene
     rest_vertices : (V, 3) float, object coordinates of the body texture (the body model's rest mesh)
     supersample : int, render at this multiple of the size and average down
-    style : "texture" (strong texture for flow) or "person" (skin tones, for person detectors)
+    style : "texture" (strong texture for flow), "person" (skin tones, for person detectors) or
+        "face" ("person" with a face and hair; ``rest_vertices`` must be Anny's rest mesh)
 
     Returns
     -------

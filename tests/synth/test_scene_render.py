@@ -147,3 +147,33 @@ def test_start_spread_lines_people_up(body):
     # horizontal image position of each person's root in the first frame
     u = lambda s: s.intrinsics.fx * s.transl[:, 0, 0] / s.transl[:, 0, 2] + s.intrinsics.cx
     assert np.ptp(u(spread)) > 1.8 * np.ptp(u(bunched))
+
+
+def test_face_style_paints_the_head_only_and_its_front_unlike_its_back(body):
+    """The "face" style differs from "person" only on the head, with hair at the back of it and
+    eyes and a mouth at the front: a head seen from behind looks unlike one seen from the front."""
+    from anthrotap.synth.render import face_paint
+
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=2, width=320, height=180, seed=2), body)
+    plain = render_scene(scene, body.rest_vertices, style="person").astype(int)
+    painted = render_scene(scene, body.rest_vertices, style="face").astype(int)
+    changed = np.abs(painted - plain).sum(-1) > 30  # (T, H, W)
+    paint = face_paint(body.rest_vertices)
+    head = np.flatnonzero(paint[:, 3] > 0)
+    xy, _ = project(scene.vertices[0][:, head], scene.intrinsics)  # (T, n, 2)
+    for t in range(2):
+        lo = np.floor(xy[t].min(0)).astype(int) - 2
+        hi = np.ceil(xy[t].max(0)).astype(int) + 3
+        near_head = np.zeros(changed[t].shape, bool)
+        near_head[max(lo[1], 0):hi[1], max(lo[0], 0):hi[0]] = True
+        assert changed[t].sum() >= 5
+        assert not (changed[t] & ~near_head).any()
+    # on the rest mesh (face towards -z): hair behind the ears, eyes and mouth in front of them
+    z = body.rest_vertices[:, 2]
+    dark = paint[:, 3] > 0
+    hair = dark & (paint[:, 0] > 0.12) & (paint[:, 0] < 0.2)
+    mouth = dark & (paint[:, 0] > 0.5)
+    eyes = dark & (paint[:, 0] < 0.1)
+    assert hair.sum() > 50 and (z[hair] > -0.1).mean() > 0.8
+    assert eyes.sum() >= 4 and mouth.sum() >= 2
+    assert (z[eyes] < -0.09).all() and (z[mouth] < -0.09).all()
