@@ -195,3 +195,66 @@ def test_a_tile_counts_as_changed_once_someone_steps_in(newcomer):
     assert not tiles.needs_search(0, newcomer[18])  # searched at 17: as at that run
     tiles.forget(88.0, 80.0)  # someone tracked there was lost: their tile is searched again
     assert tiles.needs_search(0, newcomer[18]) and not tiles.needs_search(1, newcomer[18])
+
+
+@pytest.fixture(scope="module")
+def walker_and_newcomer(sample_video):
+    """The newcomer clip's background and newcomer (from frame 17 on, 81 px tall, top left), plus
+    a real person 162 px tall (cut from Sports2D frame 60) who walks 3 px a frame across the
+    middle of the frame from the start, so the tiles they cross change every frame."""
+    import cv2
+
+    frames, _ = read_frames(sample_video, DecodeConfig(max_side=640, max_frames=61))
+    frame = frames[60]
+    walker = frame[190:352, 445:556]
+    small = cv2.resize(walker, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    clip = np.repeat(cv2.GaussianBlur(frame, (0, 0), 40)[None], 32, 0)
+    for t in range(32):
+        x = 200 + 3 * t
+        clip[t, 150:150 + walker.shape[0], x:x + walker.shape[1]] = walker
+    clip[17:, 40:40 + small.shape[0], 60:60 + small.shape[1]] = small
+    return clip
+
+
+def test_a_tracked_walker_does_not_make_their_tiles_changed(walker_and_newcomer, monkeypatch):
+    """``unchanged_besides_people``: the cells a tracked person covers (now or at the tile's last
+    run) are left out of a tile's change, so the tiles a walker crosses are not searched again for
+    their motion alone; the newcomer in another part of the frame is still found in the same
+    frame, with the same landmarks, as with every tile searched."""
+    from anthrotap.mesh import blazepose
+
+    clip = walker_and_newcomer
+    runs = []
+    detect = blazepose.BlazePose.detect
+    monkeypatch.setattr(blazepose.BlazePose, "detect", lambda self, image: runs.append(1) or detect(self, image))
+    every = detect_people(clip, 30.0, DetectionConfig(unchanged_below=0))
+    runs.clear()
+    gated = detect_people(clip, 30.0, DetectionConfig())
+    n_gated = len(runs)
+    runs.clear()
+    besides = detect_people(clip, 30.0, DetectionConfig(unchanged_besides_people=True))
+    assert (every.count[:17] == 1).all() and (every.count[24:] == 2).all()  # the walker, then the newcomer too
+    np.testing.assert_array_equal(besides.count, every.count)
+    np.testing.assert_array_equal(besides.keypoints, every.keypoints)
+    assert len(runs) < n_gated, (len(runs), n_gated)  # the walker's tiles are searched less
+
+
+def test_cells_a_tracked_person_covers_are_left_out_of_the_change(walker_and_newcomer):
+    """The tile signatures with ``besides_people``: the walker's own motion leaves their tile
+    unchanged when their boxes are given (and changed when not, or without the option); the
+    newcomer stepping into the tile outside the walker's boxes changes it."""
+    from anthrotap.mesh.detect import _UnchangedTiles
+
+    clip = walker_and_newcomer
+    tile = (0, 0, 360)  # holds the newcomer (x 60-116, y 40-121) and the walker's start (x 200-311, y 150-312)
+    box = lambda t: np.array([200 + 3 * t, 150, 311 + 3 * t, 312], np.float32)
+    plain = _UnchangedTiles(16, 1.0, [tile])
+    tiles = _UnchangedTiles(16, 1.0, [tile], besides_people=True)
+    assert plain.needs_search(0, clip[0]) and tiles.needs_search(0, clip[0], [box(0)])
+    assert plain.needs_search(0, clip[4])  # the walker moved: changed
+    assert not tiles.needs_search(0, clip[4], [box(4)])  # boxes now and at the last run (0) cover the motion
+    assert not tiles.needs_search(0, clip[12], [box(12)])
+    assert tiles.needs_search(0, clip[20], [box(20)])  # the newcomer stepped in, outside the boxes
+    untold = _UnchangedTiles(16, 1.0, [tile], besides_people=True)
+    assert untold.needs_search(0, clip[0], [box(0)])
+    assert untold.needs_search(0, clip[12])  # no boxes now: the walker's cells beyond their last boxes count

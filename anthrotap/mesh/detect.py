@@ -69,6 +69,13 @@ class DetectionConfig(BaseModel):
                                    "since, is not searched again: whoever it showed then was found or refused then "
                                    "(0: every scheduled tile is searched; 16 against 0: the same synthetic labels, "
                                    "Sports2D detection x1.3 faster, docs/mesh_recovery.md, '2026-12-18, last')")
+    unchanged_besides_people: bool = Field(False, description="LiteRT runtime, with unchanged_below: cells covered "
+                                           "by a person tracked in the frame (landmark box grown by 15%), now or at "
+                                           "the tile's last run, are left out of the tile's change: the change there "
+                                           "is the tracked people's own motion. Sports2D detection x1.5 faster with "
+                                           "the same people meshed, but people stepping out from behind a tracked "
+                                           "one are found later, and the synthetic crowds' labels got worse in 3 of "
+                                           "8 rows, so not the default (docs/mesh_recovery.md, '2026-12-18, late')")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
@@ -312,7 +319,8 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
         return all(np.hypot(cx - hx, cy - hy) > r / 3 for hx, hy in (_hip_centre(p[0], p[1]) for p in found))
 
     records, chains, tracked = [], [], []  # per frame [(person, mask affine, pose)]; chains [(t, i)]
-    unchanged = _UnchangedTiles(config.unchanged_below, k, tiles) if config.unchanged_below > 0 else None
+    unchanged = _UnchangedTiles(config.unchanged_below, k, tiles, config.unchanged_besides_people) \
+        if config.unchanged_below > 0 else None
     stretch = 1  # the searches' intervals are this many times the configured ones (search_backoff)
     for t in range(T):
         full = frames[t]
@@ -335,11 +343,12 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
             searched = True
         if t in tile_set:
             side_full = min(H, W)
+            people_boxes = [keypoint_boxes(f[0][0], f[0][1]) for f in found]
             for index, (left, top, side) in enumerate(tiles):
                 if not _scheduled(t, side, side_full, config, stretch):
                     continue
                 searched = True
-                if unchanged is not None and not unchanged.needs_search(index, work):
+                if unchanged is not None and not unchanged.needs_search(index, work, people_boxes):
                     continue  # as at its last run: whoever it showed then was found or refused then
                 tile = full[top:top + side, left:left + side]
                 if side > config.max_side:
@@ -392,18 +401,25 @@ class _UnchangedTiles:
     signatures: the tile's region of the working frame averaged over cells of ``_CELL`` px,
     colour kept. A tile is unchanged while no cell's mean moved by ``below`` or more in any
     channel since its last run (the signature is taken at runs only, so slow drift adds up to a
-    change and a run), and nobody tracked within it has been lost since.
+    change and a run), and nobody tracked within it has been lost since. With ``besides_people``,
+    cells covered by the frame's tracked people (now or at the tile's last run) do not count.
 
     below : the change (0-255) under which a tile is unchanged
     k : frame pixels per working pixel
     tiles : [(left, top, side)] the tiles, frame px (:func:`_tile_windows`)
+    besides_people : leave tracked people's cells out of the change
     """
 
     _CELL = 8
+    #: a tracked person's landmark box, grown by this share of its longer side on every side,
+    #: covers their pixels
+    _PAD = 0.15
 
-    def __init__(self, below: float, k: float, tiles):
+    def __init__(self, below: float, k: float, tiles, besides_people: bool = False):
         self.below, self.k, self.regions = float(below), float(k), list(tiles)
+        self.besides_people = bool(besides_people)
         self.signatures: dict = {}  # tile index -> signature at its last run
+        self.people: dict = {}  # tile index -> (n, m) bool cells covered by tracked people at its last run
 
     def _signature(self, index: int, work: np.ndarray) -> np.ndarray | None:
         """(n, m, 3) float32 cell means of tile ``index`` in the working frame ``work`` (h, w, 3),
@@ -417,14 +433,41 @@ class _UnchangedTiles:
             return None
         return cv2.resize(work[y0:y1, x0:x1], (m, n), interpolation=cv2.INTER_AREA).astype(np.float32)
 
-    def needs_search(self, index: int, work: np.ndarray) -> bool:
+    def _covered(self, index: int, shape, boxes) -> np.ndarray:
+        """(n, m) bool: cells of tile ``index`` (signature grid ``shape``) that touch one of
+        ``boxes`` (frame px, x0, y0, x1, y1)."""
+        n, m = shape
+        left, top, side = self.regions[index]
+        out = np.zeros((n, m), bool)
+        cell = side / np.array([m, n])  # frame px per cell (x, y), nearly; edges clipped by the frame
+        for b in boxes:
+            if not np.isfinite(b).all():
+                continue
+            pad = self._PAD * max(b[2] - b[0], b[3] - b[1])  # the landmark box misses hair, hands, feet
+            j0, i0 = np.floor((np.asarray(b[:2]) - pad - (left, top)) / cell).astype(int)
+            j1, i1 = np.floor((np.asarray(b[2:]) + pad - (left, top)) / cell).astype(int)
+            out[max(i0, 0):max(i1 + 1, 0), max(j0, 0):max(j1 + 1, 0)] = True
+        return out
+
+    def needs_search(self, index: int, work: np.ndarray, people_boxes=()) -> bool:
         """Whether tile ``index`` must be searched in the working frame ``work``: it was never
-        searched, a tracked person was lost in it, or its pixels changed since its last run. When
-        it must, the caller runs the detector on it now, and its signature is kept as the run's."""
+        searched, a tracked person was lost in it, or its pixels changed since its last run (with
+        ``besides_people``, only cells not covered by ``people_boxes``, the frame's tracked
+        people, nor by those at the last run, count). When it must, the caller runs the detector
+        on it now, and its signature is kept as the run's."""
         old, now = self.signatures.get(index), self._signature(index, work)
-        if old is not None and now is not None and float(np.abs(old - now).max()) < self.below:
-            return False
+        covered = None
+        if self.besides_people and now is not None:
+            covered = self._covered(index, now.shape[:2], people_boxes)
+        if old is not None and now is not None and old.shape == now.shape:
+            change = np.abs(old - now).max(-1)
+            if covered is not None:
+                change = change[~(covered | self.people.get(index, covered))]
+            if float(change.max(initial=0.0)) < self.below:
+                return False
         self.signatures[index] = now
+        if covered is not None:
+            self.people[index] = covered
         return True
 
     def forget(self, x: float, y: float) -> None:
