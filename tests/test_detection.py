@@ -258,3 +258,16 @@ def test_cells_a_tracked_person_covers_are_left_out_of_the_change(walker_and_new
     untold = _UnchangedTiles(16, 1.0, [tile], besides_people=True)
     assert untold.needs_search(0, clip[0], [box(0)])
     assert untold.needs_search(0, clip[12])  # no boxes now: the walker's cells beyond their last boxes count
+
+
+def test_only_people_standing_apart_have_their_cells_left_out():
+    """Where tracked people bunch (their boxes, grown by 15%, touch), someone may step out from
+    behind one of them, so ``unchanged_besides_people`` leaves out only the cells of people who
+    stand apart from everyone else."""
+    from anthrotap.mesh.detect import _apart
+
+    alone = np.array([400, 100, 440, 220], np.float32)
+    pair = [np.array([100, 100, 140, 220], np.float32), np.array([160, 100, 200, 220], np.float32)]  # 20 px gap
+    kept = _apart(pair + [alone])
+    assert len(kept) == 1 and np.array_equal(kept[0], alone)
+    assert len(_apart([pair[0], np.array([300, 100, 340, 220], np.float32)])) == 2  # 160 px apart

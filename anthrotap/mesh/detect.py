@@ -70,12 +70,12 @@ class DetectionConfig(BaseModel):
                                    "(0: every scheduled tile is searched; 16 against 0: the same synthetic labels, "
                                    "Sports2D detection x1.3 faster, docs/mesh_recovery.md, '2026-12-18, last')")
     unchanged_besides_people: bool = Field(False, description="LiteRT runtime, with unchanged_below: cells covered "
-                                           "by a person tracked in the frame (landmark box grown by 15%), now or at "
-                                           "the tile's last run, are left out of the tile's change: the change there "
-                                           "is the tracked people's own motion. Sports2D detection x1.5 faster with "
-                                           "the same people meshed, but people stepping out from behind a tracked "
-                                           "one are found later, and the synthetic crowds' labels got worse in 3 of "
-                                           "8 rows, so not the default (docs/mesh_recovery.md, '2026-12-18, late')")
+                                           "by a person tracked in the frame who stands apart from the others "
+                                           "(landmark boxes grown by 15% that touch no other's), now or at the "
+                                           "tile's last run, are left out of the tile's change: the change there is "
+                                           "that person's own motion. Sports2D detection x1.5 faster with the same "
+                                           "people meshed; not the default: one of 8 synthetic crowd rows got worse "
+                                           "(docs/mesh_recovery.md, '2026-12-18, late')")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
@@ -343,7 +343,8 @@ def _litert_pass(frames, fps: float, config: DetectionConfig, masks: "MaskPool |
             searched = True
         if t in tile_set:
             side_full = min(H, W)
-            people_boxes = [keypoint_boxes(f[0][0], f[0][1]) for f in found]
+            people_boxes = _apart([keypoint_boxes(f[0][0], f[0][1]) for f in found]) \
+                if config.unchanged_besides_people else []
             for index, (left, top, side) in enumerate(tiles):
                 if not _scheduled(t, side, side_full, config, stretch):
                     continue
@@ -402,7 +403,8 @@ class _UnchangedTiles:
     colour kept. A tile is unchanged while no cell's mean moved by ``below`` or more in any
     channel since its last run (the signature is taken at runs only, so slow drift adds up to a
     change and a run), and nobody tracked within it has been lost since. With ``besides_people``,
-    cells covered by the frame's tracked people (now or at the tile's last run) do not count.
+    cells covered by the boxes the caller gives (tracked people standing apart, now or at the
+    tile's last run; :func:`_apart`) do not count.
 
     below : the change (0-255) under which a tile is unchanged
     k : frame pixels per working pixel
@@ -411,9 +413,6 @@ class _UnchangedTiles:
     """
 
     _CELL = 8
-    #: a tracked person's landmark box, grown by this share of its longer side on every side,
-    #: covers their pixels
-    _PAD = 0.15
 
     def __init__(self, below: float, k: float, tiles, besides_people: bool = False):
         self.below, self.k, self.regions = float(below), float(k), list(tiles)
@@ -443,9 +442,9 @@ class _UnchangedTiles:
         for b in boxes:
             if not np.isfinite(b).all():
                 continue
-            pad = self._PAD * max(b[2] - b[0], b[3] - b[1])  # the landmark box misses hair, hands, feet
-            j0, i0 = np.floor((np.asarray(b[:2]) - pad - (left, top)) / cell).astype(int)
-            j1, i1 = np.floor((np.asarray(b[2:]) + pad - (left, top)) / cell).astype(int)
+            b = _grown(b)
+            j0, i0 = np.floor((b[:2] - (left, top)) / cell).astype(int)
+            j1, i1 = np.floor((b[2:] - (left, top)) / cell).astype(int)
             out[max(i0, 0):max(i1 + 1, 0), max(j0, 0):max(j1 + 1, 0)] = True
         return out
 
@@ -476,6 +475,26 @@ class _UnchangedTiles:
         for index, (left, top, side) in enumerate(self.regions):
             if left <= x < left + side and top <= y < top + side:
                 self.signatures.pop(index, None)
+
+
+#: a tracked person's landmark box, grown by this share of its longer side on every side, covers
+#: their pixels (the landmarks miss the hair, hands and feet)
+_PERSON_PAD = 0.15
+
+
+def _grown(box) -> np.ndarray:
+    """(4,) a landmark box (x0, y0, x1, y1) grown to cover the person's pixels."""
+    b = np.asarray(box, np.float64)
+    pad = _PERSON_PAD * max(b[2] - b[0], b[3] - b[1])
+    return np.concatenate([b[:2] - pad, b[2:] + pad])
+
+
+def _apart(boxes: list) -> list:
+    """The landmark boxes whose grown box touches no other's: people standing apart. Where
+    people bunch, someone may step out from behind another, so their cells keep counting."""
+    grown = [_grown(b) for b in boxes]
+    return [b for i, b in enumerate(boxes) if np.isfinite(grown[i]).all()
+            and all(box_overlap(grown[i], g) == 0 for j, g in enumerate(grown) if j != i)]
 
 
 def _settle_chain(people: list, chain: list, fps: float, config: DetectionConfig) -> None:
