@@ -458,7 +458,7 @@ class _UnchangedTiles:
         covered = None
         if self.besides_people and now is not None:
             covered = self._covered(index, now.shape[:2], people_boxes)
-        if old is not None and now is not None and old.shape == now.shape:
+        if old is not None and now is not None:
             change = np.abs(old - now).max(-1)
             if covered is not None:
                 change = change[~(covered | self.people.get(index, covered))]
