@@ -217,8 +217,8 @@ def walker_and_newcomer(sample_video):
 
 
 def test_a_tracked_walker_does_not_make_their_tiles_changed(walker_and_newcomer, monkeypatch):
-    """``unchanged_besides_people``: the cells a tracked person covers (now or at the tile's last
-    run) are left out of a tile's change, so the tiles a walker crosses are not searched again for
+    """``unchanged_besides_people``: the cells a tracked person covers (and those they walked off
+    that show the background a run saw before) are left out of a tile's change, so the tiles a walker crosses are not searched again for
     their motion alone; the newcomer in another part of the frame is still found in the same
     frame, with the same landmarks, as with every tile searched."""
     from anthrotap.mesh import blazepose
@@ -241,8 +241,9 @@ def test_a_tracked_walker_does_not_make_their_tiles_changed(walker_and_newcomer,
 
 def test_cells_a_tracked_person_covers_are_left_out_of_the_change(walker_and_newcomer):
     """The tile signatures with ``besides_people``: the walker's own motion leaves their tile
-    unchanged when their boxes are given (and changed when not, or without the option); the
-    newcomer stepping into the tile outside the walker's boxes changes it."""
+    unchanged when their boxes are given (and changed when not, or without the option) until
+    they walk off cells that no run saw uncovered; the newcomer stepping into the tile outside
+    the walker's boxes changes it."""
     from anthrotap.mesh.detect import _UnchangedTiles
 
     clip = walker_and_newcomer
@@ -253,11 +254,71 @@ def test_cells_a_tracked_person_covers_are_left_out_of_the_change(walker_and_new
     assert plain.needs_search(0, clip[0]) and tiles.needs_search(0, clip[0], [box(0)])
     assert plain.needs_search(0, clip[4])  # the walker moved: changed
     assert not tiles.needs_search(0, clip[4], [box(4)])  # boxes now and at the last run (0) cover the motion
-    assert not tiles.needs_search(0, clip[12], [box(12)])
+    # by 12 it walked off cells of its start that no run saw uncovered (the walker's pixels at 0):
+    # they count (someone could have stood behind it); from that run on they are background seen
+    assert tiles.needs_search(0, clip[12], [box(12)])
+    assert not tiles.needs_search(0, clip[16], [box(16)])
     assert tiles.needs_search(0, clip[20], [box(20)])  # the newcomer stepped in, outside the boxes
     untold = _UnchangedTiles(16, 1.0, [tile], besides_people=True)
     assert untold.needs_search(0, clip[0], [box(0)])
     assert untold.needs_search(0, clip[12])  # no boxes now: the walker's cells beyond their last boxes count
+
+
+@pytest.fixture(scope="module")
+def walker_and_hidden(sample_video):
+    """The walker clip's background and walker (162 px tall, 3 px a frame to the right from x 200),
+    and a still person 81 px tall (the newcomer, cut from the same real frame) standing behind the
+    walker's start (x 215-270, y 200-281): hidden at first, uncovered as the walker walks off
+    (fully by frame 24)."""
+    import cv2
+
+    frames, _ = read_frames(sample_video, DecodeConfig(max_side=640, max_frames=61))
+    frame = frames[60]
+    walker = frame[190:352, 445:556]
+    small = cv2.resize(walker, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    clip = np.repeat(cv2.GaussianBlur(frame, (0, 0), 40)[None], 40, 0)
+    clip[:, 200:200 + small.shape[0], 215:215 + small.shape[1]] = small
+    for t in range(40):
+        x = 200 + 3 * t
+        clip[t, 150:150 + walker.shape[0], x:x + walker.shape[1]] = walker
+    return clip
+
+
+def test_someone_a_tracked_walker_uncovers_is_found(walker_and_hidden):
+    """``unchanged_besides_people`` leaves a tracked person's cells out of a tile's change, but not
+    the cells they walk off where something else than the background seen before shows: the
+    person who stood behind them is found in the same frame, with the same landmarks, as with
+    every tile searched."""
+    clip = walker_and_hidden
+    every = detect_people(clip, 30.0, DetectionConfig(unchanged_below=0))
+    besides = detect_people(clip, 30.0, DetectionConfig(unchanged_besides_people=True))
+    assert every.count[0] == 1 and (every.count[-8:] == 2).all(), every.count  # the walker; then both
+    np.testing.assert_array_equal(besides.count, every.count)
+    np.testing.assert_array_equal(besides.keypoints, every.keypoints)
+
+
+def test_cells_a_person_walks_off_count_unless_the_old_background_is_back():
+    """The tile signatures with ``besides_people``: where a tracked person (value 200 on a flat 100
+    background) walks off cells the detector saw as background at an earlier run, the tile is
+    unchanged; where the cells they walk off show something else (someone who stood behind them,
+    value 50), it is changed."""
+    from anthrotap.mesh.detect import _UnchangedTiles
+
+    def frame(x, behind=False):
+        f = np.full((360, 360, 3), 100, np.uint8)
+        if behind:
+            f[100:260, 110:150] = 50
+        f[100:260, x:x + 60] = 200
+        return f
+
+    box = lambda x: np.array([x, 100, x + 60, 260], np.float32)
+    tiles = _UnchangedTiles(16, 1.0, [(0, 0, 360)], besides_people=True)
+    replay = _UnchangedTiles(16, 1.0, [(0, 0, 360)], besides_people=True)
+    for t in (tiles, replay):
+        assert t.needs_search(0, frame(250), [box(250)])  # first look: the background at x 76-184 seen
+        assert t.needs_search(0, frame(100), [box(100)])  # it walked off cells not seen uncovered before
+    assert not tiles.needs_search(0, frame(200), [box(200)])  # off x 100-160: the background seen at 250 is back
+    assert replay.needs_search(0, frame(200, behind=True), [box(200)])  # off x 100-160: someone else is there
 
 
 def test_only_people_standing_apart_have_their_cells_left_out():
@@ -271,3 +332,20 @@ def test_only_people_standing_apart_have_their_cells_left_out():
     kept = _apart(pair + [alone])
     assert len(kept) == 1 and np.array_equal(kept[0], alone)
     assert len(_apart([pair[0], np.array([300, 100, 340, 220], np.float32)])) == 2  # 160 px apart
+
+
+def test_the_litert_runtime_does_not_import_mediapipe(sample_video):
+    """The default runtime reads the two tflite files from the mediapipe wheel without importing
+    mediapipe (its import costs ~0.5 s of every cold start, matplotlib included): a fresh process
+    detects the person and has neither module loaded."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from anthrotap.video import DecodeConfig, read_frames; "
+            "from anthrotap.mesh.detect import detect_people; "
+            f"frames, fps = read_frames({str(sample_video)!r}, DecodeConfig(max_side=640, max_frames=61)); "
+            "d = detect_people(frames[58:61], fps); "
+            "print(int(d.count.max()), 'mediapipe' in sys.modules, 'matplotlib' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    found, mediapipe, matplotlib = out.stdout.split()[-3:]
+    assert int(found) >= 1 and (mediapipe, matplotlib) == ("False", "False"), out.stdout + out.stderr

@@ -13,6 +13,7 @@ without mediapipe's graph runtime, which costs about twice the models' own time 
 Coordinates: image pixels, x right, y down, pixel centres at integer coordinates.
 """
 
+import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,11 +31,12 @@ _N_ALL = 39  # 33 body landmarks + 6 auxiliary (33: hip centre, 34: body-circle 
 
 def model_files() -> tuple[Path, Path]:
     """(detector, landmark model) tflite files inside the installed mediapipe wheel."""
-    try:
-        import mediapipe
-    except ImportError as exc:
-        raise AnthroTAPError("mediapipe is not installed; run scripts/setup.sh") from exc
-    modules = Path(mediapipe.__file__).parent / "modules"
+    # found, not imported: importing mediapipe costs ~0.5 s (it pulls in matplotlib), and the LiteRT
+    # runtime needs only these two files
+    spec = importlib.util.find_spec("mediapipe")
+    if spec is None or not spec.submodule_search_locations:
+        raise AnthroTAPError("mediapipe is not installed; run scripts/setup.sh")
+    modules = Path(list(spec.submodule_search_locations)[0]) / "modules"
     files = (modules / "pose_detection" / "pose_detection.tflite", modules / "pose_landmark" / "pose_landmark_full.tflite")
     for file in files:
         if not file.is_file():
