@@ -403,8 +403,11 @@ class _UnchangedTiles:
     colour kept. A tile is unchanged while no cell's mean moved by ``below`` or more in any
     channel since its last run (the signature is taken at runs only, so slow drift adds up to a
     change and a run), and nobody tracked within it has been lost since. With ``besides_people``,
-    cells covered by the boxes the caller gives (tracked people standing apart, now or at the
-    tile's last run; :func:`_apart`) do not count.
+    cells covered by the boxes the caller gives (tracked people standing apart; :func:`_apart`)
+    do not count, and neither do cells such a box covered at the tile's last run that now show
+    what they showed at the latest run at which no box covered them (the background a person
+    walked off, seen by the detector before). A cell a person uncovers that shows something
+    else counts: it may be someone who stood behind them.
 
     below : the change (0-255) under which a tile is unchanged
     k : frame pixels per working pixel
@@ -419,6 +422,7 @@ class _UnchangedTiles:
         self.besides_people = bool(besides_people)
         self.signatures: dict = {}  # tile index -> signature at its last run
         self.people: dict = {}  # tile index -> (n, m) bool cells covered by tracked people at its last run
+        self.background: dict = {}  # tile index -> ((n, m, 3) cells at the latest run none covered them, (n, m) bool seen)
 
     def _signature(self, index: int, work: np.ndarray) -> np.ndarray | None:
         """(n, m, 3) float32 cell means of tile ``index`` in the working frame ``work`` (h, w, 3),
@@ -452,7 +456,8 @@ class _UnchangedTiles:
         """Whether tile ``index`` must be searched in the working frame ``work``: it was never
         searched, a tracked person was lost in it, or its pixels changed since its last run (with
         ``besides_people``, only cells not covered by ``people_boxes``, the frame's tracked
-        people, nor by those at the last run, count). When it must, the caller runs the detector
+        people, nor those a person uncovered since the last run where the background seen before
+        is back, count). When it must, the caller runs the detector
         on it now, and its signature is kept as the run's."""
         old, now = self.signatures.get(index), self._signature(index, work)
         covered = None
@@ -461,12 +466,19 @@ class _UnchangedTiles:
         if old is not None and now is not None:
             change = np.abs(old - now).max(-1)
             if covered is not None:
-                change = change[~(covered | self.people.get(index, covered))]
+                ignored = covered.copy()
+                if index in self.people:  # uncovered since the last run: ignored where the old background is back
+                    seen_bg, seen = self.background[index]
+                    ignored |= self.people[index] & ~covered & seen & (np.abs(seen_bg - now).max(-1) < self.below)
+                change = change[~ignored]
             if float(change.max(initial=0.0)) < self.below:
                 return False
         self.signatures[index] = now
         if covered is not None:
             self.people[index] = covered
+            seen_bg, seen = self.background.get(index, (now.copy(), np.zeros(covered.shape, bool)))
+            seen_bg[~covered], seen = now[~covered], seen | ~covered
+            self.background[index] = (seen_bg, seen)
         return True
 
     def forget(self, x: float, y: float) -> None:
