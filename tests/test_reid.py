@@ -190,3 +190,32 @@ def test_specks_found_now_and_then_are_linked_to_nothing():
     whole, _ = relink_tracks(frames, _tracks([[(r, truth["green"][r])] for r in long_runs]),
                              ReidConfig(min_link_frames=5))
     assert whole.n_people == 1
+
+
+def test_a_track_that_slides_onto_someone_else_is_cut_where_its_appearance_changes():
+    # red walks right, green left; green's own track was lost at frame 16, and at frame 20 red's
+    # track slid onto green (no other track touches it then, so no contact cut); red is found
+    # again, as a new track, from frame 26
+    xs = {"red": np.linspace(100, 380, T), "green": np.linspace(380, 100, T)}
+    frames, truth = _scene(xs)
+    red, slid, green, red_again = np.arange(0, 20), np.arange(20, T), np.arange(0, 17), np.arange(26, T)
+    tracks = _tracks([[(red, truth["red"][red]), (slid, truth["green"][slid])], [(green, truth["green"][green])],
+                      [(red_again, truth["red"][red_again])]])
+    mixed = lambda tr: [p for p in range(tr.n_people) if len(set(_owner(tr, truth)[p][_owner(tr, truth)[p] >= 0].tolist())) > 1]
+    plain, _ = relink_tracks(frames, tracks)
+    assert mixed(plain), "without the appearance cut the slid track stays mixed"
+    fixed, stats = relink_tracks(frames, tracks, ReidConfig(appearance_cut=0.45))
+    assert not mixed(fixed) and fixed.n_people == 2, _owner(fixed, truth).tolist()
+    assert fixed.observed.sum() == tracks.observed.sum() and stats["joined_across_tracks"] >= 2
+
+
+def test_appearance_cuts_only_where_the_appearance_changes():
+    from anthrotap.mesh.reid import _appearance_cuts
+
+    xs = {"red": np.linspace(100, 380, T), "green": np.linspace(380, 100, T)}
+    frames, truth = _scene(xs)
+    first, then = np.arange(0, 20), np.arange(20, T)
+    tracks = _tracks([[(first, truth["red"][first]), (then, truth["green"][then])], [(np.arange(T), truth["red"])]])
+    desc = appearance_descriptors(frames, tracks)
+    assert _appearance_cuts(desc[0], tracks.observed[0], 0.45) == [20]
+    assert _appearance_cuts(desc[1], tracks.observed[1], 0.45) == []  # red alone: one appearance, even where green passes in front

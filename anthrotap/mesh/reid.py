@@ -74,6 +74,12 @@ class ReidConfig(BaseModel):
     min_link_frames: int = Field(1, ge=1, description="pieces observed in fewer frames are linked to nothing (specks "
                                  "found now and then in foliage look alike and stay in place)")
     lone_window: int = Field(15, ge=1, description="the receiving track must be observed within this many frames")
+    appearance_cut: float | None = Field(None, gt=0, le=1, description="also cut a track where its appearance "
+                                         "changes by more than this (Bhattacharyya distance between the mean "
+                                         "appearances of the 5 observed frames before and from a frame, the largest "
+                                         "such change within 5 frames): where two people pass, the detector's ROI "
+                                         "can slide from one to the other with no other track in contact; the "
+                                         "re-link then joins each piece to its own person. None: contacts only")
 
 
 def _polygon_hist(hsv: np.ndarray, points: np.ndarray, bins: tuple[int, int, int],
@@ -169,6 +175,26 @@ def _contact_cuts(tracks: PersonTracks, contact_iou: float) -> list[list[int]]:
     return [sorted(c) for c in cuts]
 
 
+def _appearance_cuts(desc: np.ndarray, observed: np.ndarray, threshold: float, half: int = 5,
+                     min_frames: int = 3) -> list[int]:
+    """The frames of one track at which its appearance changes: the distance between the mean
+    appearances of the ``half`` observed frames before a frame and the ``half`` from it (each with
+    at least ``min_frames`` frames that have one) exceeds ``threshold`` and is the largest within
+    ``half`` observed frames either side.
+
+    desc : (T, D) the track's appearance per frame (NaN where none); observed : (T,) bool
+    """
+    obs = np.flatnonzero(observed)
+    change = np.full(len(obs), -1.0)
+    for i in range(1, len(obs)):
+        before, after = obs[max(0, i - half):i], obs[i:i + half]
+        if min(np.isfinite(desc[before]).all(-1).sum(), np.isfinite(desc[after]).all(-1).sum()) < min_frames:
+            continue
+        change[i] = _distance(_mean_desc(desc, before), _mean_desc(desc, after))
+    return [int(obs[i]) for i in range(len(obs))
+            if change[i] > threshold and change[i] >= change[max(0, i - half):i + half + 1].max()]
+
+
 def _distance(a: np.ndarray, b: np.ndarray) -> float:
     """Bhattacharyya distance of two descriptors (square roots of normalised histograms)."""
     return float(np.sqrt(max(0.0, 1.0 - float(a @ b))))
@@ -205,6 +231,9 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
         return tracks, stats
     desc = appearance_descriptors(frames, tracks, config)
     cuts = _contact_cuts(tracks, config.contact_iou) if config.cut_at_contacts else [[] for _ in range(P)]
+    if config.appearance_cut is not None:
+        cuts = [sorted(set(c) | set(_appearance_cuts(desc[p], tracks.observed[p], config.appearance_cut)))
+                for p, c in enumerate(cuts)]
     pieces = []  # (track, frames)
     for p in range(P):
         obs = np.flatnonzero(tracks.observed[p])
