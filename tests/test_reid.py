@@ -219,3 +219,20 @@ def test_appearance_cuts_only_where_the_appearance_changes():
     desc = appearance_descriptors(frames, tracks)
     assert _appearance_cuts(desc[0], tracks.observed[0], 0.45) == [20]
     assert _appearance_cuts(desc[1], tracks.observed[1], 0.45) == []  # red alone: one appearance, even where green passes in front
+
+
+def test_a_person_who_walks_into_shade_is_not_cut():
+    # red walks into shade at frame 20 (brightness 0.4): the appearance changes, but into nobody
+    # else's (green stands apart), so the appearance cut leaves red's track whole
+    from anthrotap.mesh.reid import _appearance_cuts, _onto_someone_else
+
+    xs = {"red": np.linspace(60, 200, T), "green": np.full(T, 400.0)}
+    frames, truth = _scene(xs)
+    frames = _shaded(frames, truth, "red", np.arange(20, T), 0.4)
+    tracks = _tracks([[(np.arange(T), truth["red"])], [(np.arange(T), truth["green"])]])
+    desc = appearance_descriptors(frames, tracks)
+    changes = _appearance_cuts(desc[0], tracks.observed[0], 0.45)
+    assert changes == [20]  # it does change
+    assert _onto_someone_else(desc, tracks.observed, 0, changes, 30) == []
+    fixed, stats = relink_tracks(frames, tracks, ReidConfig(appearance_cut=0.45))
+    assert fixed.n_people == 2 and stats["tracklets"] == 2

@@ -78,8 +78,10 @@ class ReidConfig(BaseModel):
                                          "changes by more than this (Bhattacharyya distance between the mean "
                                          "appearances of the 5 observed frames before and from a frame, the largest "
                                          "such change within 5 frames): where two people pass, the detector's ROI "
-                                         "can slide from one to the other with no other track in contact; the "
-                                         "re-link then joins each piece to its own person. None: contacts only")
+                                         "can slide from one to the other with no other track in contact), and the "
+                                         "appearance after it is closer to another track's (within motion_frames) "
+                                         "than to its own before: the re-link then joins each piece to its own "
+                                         "person. None: contacts only")
 
 
 def _polygon_hist(hsv: np.ndarray, points: np.ndarray, bins: tuple[int, int, int],
@@ -195,6 +197,31 @@ def _appearance_cuts(desc: np.ndarray, observed: np.ndarray, threshold: float, h
             if change[i] > threshold and change[i] >= change[max(0, i - half):i + half + 1].max()]
 
 
+def _onto_someone_else(desc: np.ndarray, observed: np.ndarray, p: int, frames: list[int], window: int,
+                       half: int = 5) -> list[int]:
+    """Of track ``p``'s appearance changes at ``frames``, those where it changed into someone else:
+    the mean appearance of its ``half`` observed frames from the change lies closer to another
+    track's (over that track's frames within ``window`` frames of the change) than to its own
+    ``half`` frames before. A person who turns or walks into shade changes too, but into nobody.
+
+    desc : (P, T, D) appearance per track and frame; observed : (P, T) bool
+    """
+    obs = np.flatnonzero(observed[p])
+    out = []
+    for t in frames:
+        i = int(np.searchsorted(obs, t))
+        before, after = _mean_desc(desc[p], obs[max(0, i - half):i]), _mean_desc(desc[p], obs[i:i + half])
+        own = _distance(before, after)
+        for q in range(observed.shape[0]):
+            near = np.flatnonzero(observed[q])
+            near = near[np.abs(near - t) <= window]
+            other = _mean_desc(desc[q], near) if q != p and len(near) else None
+            if other is not None and _distance(after, other) < own:
+                out.append(t)
+                break
+    return out
+
+
 def _distance(a: np.ndarray, b: np.ndarray) -> float:
     """Bhattacharyya distance of two descriptors (square roots of normalised histograms)."""
     return float(np.sqrt(max(0.0, 1.0 - float(a @ b))))
@@ -232,8 +259,8 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
     desc = appearance_descriptors(frames, tracks, config)
     cuts = _contact_cuts(tracks, config.contact_iou) if config.cut_at_contacts else [[] for _ in range(P)]
     if config.appearance_cut is not None:
-        cuts = [sorted(set(c) | set(_appearance_cuts(desc[p], tracks.observed[p], config.appearance_cut)))
-                for p, c in enumerate(cuts)]
+        cuts = [sorted(set(c) | set(_onto_someone_else(desc, tracks.observed, p, _appearance_cuts(
+            desc[p], tracks.observed[p], config.appearance_cut), config.motion_frames))) for p, c in enumerate(cuts)]
     pieces = []  # (track, frames)
     for p in range(P):
         obs = np.flatnonzero(tracks.observed[p])
