@@ -229,7 +229,7 @@ def test_a_tracked_walker_does_not_make_their_tiles_changed(walker_and_newcomer,
     monkeypatch.setattr(blazepose.BlazePose, "detect", lambda self, image: runs.append(1) or detect(self, image))
     every = detect_people(clip, 30.0, DetectionConfig(unchanged_below=0))
     runs.clear()
-    gated = detect_people(clip, 30.0, DetectionConfig())
+    gated = detect_people(clip, 30.0, DetectionConfig(unchanged_besides_people=False))
     n_gated = len(runs)
     runs.clear()
     besides = detect_people(clip, 30.0, DetectionConfig(unchanged_besides_people=True))

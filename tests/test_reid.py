@@ -202,7 +202,7 @@ def test_a_track_that_slides_onto_someone_else_is_cut_where_its_appearance_chang
     tracks = _tracks([[(red, truth["red"][red]), (slid, truth["green"][slid])], [(green, truth["green"][green])],
                       [(red_again, truth["red"][red_again])]])
     mixed = lambda tr: [p for p in range(tr.n_people) if len(set(_owner(tr, truth)[p][_owner(tr, truth)[p] >= 0].tolist())) > 1]
-    plain, _ = relink_tracks(frames, tracks)
+    plain, _ = relink_tracks(frames, tracks, ReidConfig(appearance_cut=None))
     assert mixed(plain), "without the appearance cut the slid track stays mixed"
     fixed, stats = relink_tracks(frames, tracks, ReidConfig(appearance_cut=0.45))
     assert not mixed(fixed) and fixed.n_people == 2, _owner(fixed, truth).tolist()

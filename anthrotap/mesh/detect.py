@@ -69,13 +69,15 @@ class DetectionConfig(BaseModel):
                                    "since, is not searched again: whoever it showed then was found or refused then "
                                    "(0: every scheduled tile is searched; 16 against 0: the same synthetic labels, "
                                    "Sports2D detection x1.3 faster, docs/mesh_recovery.md, '2026-12-18, last')")
-    unchanged_besides_people: bool = Field(False, description="LiteRT runtime, with unchanged_below: cells covered "
+    unchanged_besides_people: bool = Field(True, description="LiteRT runtime, with unchanged_below: cells covered "
                                            "by a person tracked in the frame who stands apart from the others "
-                                           "(landmark boxes grown by 15% that touch no other's), now or at the "
-                                           "tile's last run, are left out of the tile's change: the change there is "
-                                           "that person's own motion. Sports2D detection x1.5 faster with the same "
-                                           "people meshed; not the default: one of 8 synthetic crowd rows got worse "
-                                           "(docs/mesh_recovery.md, '2026-12-18, late')")
+                                           "(landmark boxes grown by 15% that touch no other's) are left out of the "
+                                           "tile's change (the change there is that person's own motion), and so "
+                                           "are cells such a person walked off since the tile's last run where the "
+                                           "background a run saw there before is back; cells they walked off that "
+                                           "show anything else count (someone who stood behind them). Against "
+                                           "False: Sports2D detection x1.3-1.4 faster with the same people meshed, "
+                                           "no synthetic row worse (docs/mesh_recovery.md, '2026-12-20')")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")

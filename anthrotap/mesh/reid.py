@@ -74,14 +74,15 @@ class ReidConfig(BaseModel):
     min_link_frames: int = Field(1, ge=1, description="pieces observed in fewer frames are linked to nothing (specks "
                                  "found now and then in foliage look alike and stay in place)")
     lone_window: int = Field(15, ge=1, description="the receiving track must be observed within this many frames")
-    appearance_cut: float | None = Field(None, gt=0, le=1, description="also cut a track where its appearance "
+    appearance_cut: float | None = Field(0.45, gt=0, le=1, description="also cut a track where its appearance "
                                          "changes by more than this (Bhattacharyya distance between the mean "
-                                         "appearances of the 5 observed frames before and from a frame, the largest "
-                                         "such change within 5 frames): where two people pass, the detector's ROI "
-                                         "can slide from one to the other with no other track in contact), and the "
-                                         "appearance after it is closer to another track's (within motion_frames) "
-                                         "than to its own before: the re-link then joins each piece to its own "
-                                         "person. None: contacts only")
+                                         "appearances of its 5 observed frames before and from a frame, the "
+                                         "largest such change within 5 frames) into someone else's (closer to "
+                                         "another track's, within motion_frames, than to its own before): where "
+                                         "two people pass, the detector's ROI can slide from one onto the other "
+                                         "with no other track in contact; the re-link then joins each piece to its "
+                                         "own person. None: contacts only (the default before 2026-12-20; "
+                                         "docs/mesh_recovery.md, '2026-12-20')")
 
 
 def _polygon_hist(hsv: np.ndarray, points: np.ndarray, bins: tuple[int, int, int],
@@ -177,7 +178,11 @@ def _contact_cuts(tracks: PersonTracks, contact_iou: float) -> list[list[int]]:
     return [sorted(c) for c in cuts]
 
 
-def _appearance_cuts(desc: np.ndarray, observed: np.ndarray, threshold: float, half: int = 5,
+#: observed frames either side of a frame whose appearances are compared (appearance cuts)
+_HALF = 5
+
+
+def _appearance_cuts(desc: np.ndarray, observed: np.ndarray, threshold: float, half: int = _HALF,
                      min_frames: int = 3) -> list[int]:
     """The frames of one track at which its appearance changes: the distance between the mean
     appearances of the ``half`` observed frames before a frame and the ``half`` from it (each with
@@ -198,7 +203,7 @@ def _appearance_cuts(desc: np.ndarray, observed: np.ndarray, threshold: float, h
 
 
 def _onto_someone_else(desc: np.ndarray, observed: np.ndarray, p: int, frames: list[int], window: int,
-                       half: int = 5) -> list[int]:
+                       half: int = _HALF) -> list[int]:
     """Of track ``p``'s appearance changes at ``frames``, those where it changed into someone else:
     the mean appearance of its ``half`` observed frames from the change lies closer to another
     track's (over that track's frames within ``window`` frames of the change) than to its own
@@ -258,9 +263,10 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
         return tracks, stats
     desc = appearance_descriptors(frames, tracks, config)
     cuts = _contact_cuts(tracks, config.contact_iou) if config.cut_at_contacts else [[] for _ in range(P)]
-    if config.appearance_cut is not None:
-        cuts = [sorted(set(c) | set(_onto_someone_else(desc, tracks.observed, p, _appearance_cuts(
-            desc[p], tracks.observed[p], config.appearance_cut), config.motion_frames))) for p, c in enumerate(cuts)]
+    if config.appearance_cut is not None:  # (contacts open the identities where they are: changes near them add nothing)
+        cuts = [sorted(set(c) | {t for t in _onto_someone_else(desc, tracks.observed, p, _appearance_cuts(
+            desc[p], tracks.observed[p], config.appearance_cut), config.motion_frames)
+            if all(abs(t - u) > _HALF for u in c)}) for p, c in enumerate(cuts)]
     pieces = []  # (track, frames)
     for p in range(P):
         obs = np.flatnonzero(tracks.observed[p])
