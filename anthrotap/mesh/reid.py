@@ -8,7 +8,9 @@ where two people overlap it may follow the wrong one, and a person who leaves an
    of shoulders and hips) and of the thighs, from the frames at full resolution.
 2. **Cut** every track in each episode where its box overlaps another track's (IoU above
    ``contact_iou``), at the frame of the largest overlap: before and after the contact, the
-   identities are open again. The pieces are tracklets.
+   identities are open again. Also cut (``appearance_cut``) where a track's appearance changes
+   into another track's with no contact near (more than 5 frames from a contact cut): the
+   detector's ROI slid from one person onto another. The pieces are tracklets.
 3. **Re-link** tracklet ends to later tracklet starts by one assignment (Hungarian): cost =
    Bhattacharyya distance of the mean appearances (end of one, start of the other) + motion
    (distance of the predicted box centre to the start box, in box diagonals, for gaps up to
@@ -263,10 +265,12 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
         return tracks, stats
     desc = appearance_descriptors(frames, tracks, config)
     cuts = _contact_cuts(tracks, config.contact_iou) if config.cut_at_contacts else [[] for _ in range(P)]
-    if config.appearance_cut is not None:  # (contacts open the identities where they are: changes near them add nothing)
-        cuts = [sorted(set(c) | {t for t in _onto_someone_else(desc, tracks.observed, p, _appearance_cuts(
-            desc[p], tracks.observed[p], config.appearance_cut), config.motion_frames)
-            if all(abs(t - u) > _HALF for u in c)}) for p, c in enumerate(cuts)]
+    if config.appearance_cut is not None:
+        for p in range(P):
+            changes = _appearance_cuts(desc[p], tracks.observed[p], config.appearance_cut)
+            slides = _onto_someone_else(desc, tracks.observed, p, changes, config.motion_frames)
+            # a contact already opens the identities where it is: changes near it add nothing
+            cuts[p] = sorted(set(cuts[p]) | {t for t in slides if all(abs(t - u) > _HALF for u in cuts[p])})
     pieces = []  # (track, frames)
     for p in range(P):
         obs = np.flatnonzero(tracks.observed[p])
