@@ -76,8 +76,9 @@ class DetectionConfig(BaseModel):
                                            "are cells such a person walked off since the tile's last run where the "
                                            "background a run saw there before is back; cells they walked off that "
                                            "show anything else count (someone who stood behind them). Against "
-                                           "False: Sports2D detection x1.6 faster (mesh recovery x1.3) with the same people meshed, "
-                                           "no synthetic row worse (docs/mesh_recovery.md, '2026-12-20')")
+                                           "False: Sports2D detection x1.6 faster (mesh recovery x1.3) with the "
+                                           "same people meshed, no synthetic row worse (docs/mesh_recovery.md, "
+                                           "'2026-12-20')")
     reroi_shift: float = Field(0.1, gt=0, description="LiteRT runtime: the landmark model runs a second time on the ROI "
                                "its landmarks give when that ROI's centre moved by more than this share of its side "
                                "(or its side changed by more than twice the share)")
