@@ -4,7 +4,9 @@ video frame per stage; and what storing flow quantised (float16, 1/64 px) change
 filter's decisions.
 
 Target: the filter-only re-run (a new filter setting, into the same output folder) costs at most
-3% of the cold run.
+3% of the cold run. The replies of 503 that Prefect's server sends during the cached and
+filter-only runs are counted: each one is a ~2 s back-off in Prefect's client
+(``bench/prefect_pause.py``).
 
     .venv/bin/python bench/cache.py [--frames 90] [--repeats 3] [--json out.json] [--profile out.prof]
 """
@@ -13,8 +15,10 @@ import argparse
 import json
 import os
 import shutil
+import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +71,11 @@ def main():
     from flows.annotate import AnnotateParameters, annotate
     from storage import open_cache
 
+    sys.path.insert(0, str(ROOT / "bench"))
+    from prefect_pause import count_replies
+
+    replies: Counter = Counter()
+    count_replies(replies)
     work = Path(tempfile.mkdtemp(prefix="anthrotap-bench-cache-"))
     video = ROOT / "data" / "samples" / "sports2d_demo.mp4"
     # every output written (also for clips shorter than the loader's 95 frames): the export is measured whole
@@ -82,6 +91,7 @@ def main():
             t0 = time.perf_counter()
             cold = annotate(params)
             cold_s = time.perf_counter() - t0
+            replies.clear()  # from here: the cached and filter-only runs
             cached, filter_only = [], []
             for i in range(args.repeats):  # fully cached runs first: a filter change rewrites the label files
                 t0 = time.perf_counter()
@@ -118,6 +128,8 @@ def main():
             "filter_only_over_cold": round(float(np.median(filter_only)) / cold_s, 4),
             "cold_stage_seconds": cold["videos"][0]["seconds"],
             "filter_only_stage_seconds": again["videos"][0]["seconds"],
+            "rerun_replies_503": sum(n for k, n in replies.items() if k.startswith("503")),
+            "rerun_requests": replies["requests"],
             "bytes_per_frame_per_stage": {s: round(float(np.median(b)) / T) for s, b in sorted(per_stage.items())},
         }
         frames, _ = read_frames(video, DecodeConfig(max_side=640, max_frames=min(args.frames, 40)))

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Bring up the local stack: Prefect server (127.0.0.1, SQLite, analytics off), the process work
 # pool, the letsdance deployment and a worker. Idempotent; PIDs in .prefect/run/. Down: stack_down.sh
-# For dataset runs, export PREFECT_API_DATABASE_CONNECTION_URL=postgresql+asyncpg://... first: the
-# server then keeps its records in PostgreSQL (SQLite costs ~2 s per video in re-runs; docs/orchestration.md).
+# The server reads prefect.toml here: it writes task runs in batches, which removes SQLite's 503 replies
+# and Prefect's 2 s back-offs from re-runs (docs/orchestration.md). To keep its records in PostgreSQL
+# instead, export PREFECT_API_DATABASE_CONNECTION_URL=postgresql+asyncpg://... first.
 set -euo pipefail
 source "$(dirname "$0")/stack_env.sh"
 cd "$ROOT"
