@@ -104,8 +104,8 @@ def run_stages(video: Path, meshes: Path, mesh: str = "precomputed") -> dict:
     v = stage("visibility", visibility, m, p, cfg)
     fl = stage("flow", optical_flow, d, cfg)
     f = stage("filtering", filtering, p, v, fl, cfg)
-    mt = stage("metrics", metrics, d, m, p, f, cfg)
-    stage("export", export, source, out_root, d, m, p, f, mt, cfg)
+    stage("metrics", metrics, d, m, p, f, cfg)
+    stage("export", export, source, out_root, d, m, p, f, cfg)
     cache = open_cache(root)
     T, Hd, Wd = (int(v) for v in cache.open("decode", d.key).group["frames"].shape[:3])
     for name, ref in refs.items():

@@ -141,8 +141,13 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     if beside:
         fl = flows.result()
     f = call(filtering)(root, p, v, fl, cfg, "filtering" in force)
-    mt = call(metrics)(root, d, m, p, f, cfg, "metrics" in force)
-    e = call(export)(root, source, params.output_root, d, m, p, f, mt, cfg, "export" in force)
+    if beside:  # metrics beside the export (whose track overlay is most of a filter-only re-run)
+        measuring = metrics.submit(root, d, m, p, f, cfg, "metrics" in force)
+    else:
+        mt = call(metrics)(root, d, m, p, f, cfg, "metrics" in force)
+    e = call(export)(root, source, params.output_root, d, m, p, f, cfg, "export" in force)
+    if beside:
+        mt = measuring.result()
     refs = {r.stage: r for r in (d, m, p, v, fl, f, mt, e)}
     cache = open_cache(root)
     summary = {"name": source.name, **cache.open("metrics", mt.key).attrs,

@@ -182,14 +182,15 @@ def export(cache, refs, config, source, output_root):
     mesh_video = out / "meshes" / f"{name}.mp4"
     frames, fps = _frames(cache, decoded)
     p, f = open_input(cache, refs["projection"]), open_input(cache, refs["filtering"])
-    measured = open_input(cache, refs["metrics"]).attrs
+    body_model = open_input(cache, meshes).attrs["body_model"]
+    trainable = frames.shape[0] >= config.export.min_training_frames  # as metrics reports it
     # the video and the mesh overlay depend on decode / mesh recovery only: a filter-only
     # re-run keeps them when their sidecar says they came from the same entries (and match it)
     reuse_video = _written_from(out / video_rel, decoded.key)
     outputs = export_video_labels(out, name, frames, fps, p.array("tracks"), f.array("label_visible"),
                                   config.export, video_relpath=video_rel if reuse_video else None,
                                   person=p.array("person"), vertex=p.array("vertex"),
-                                  body_model=measured["body_model"], labels=measured["trainable"])
+                                  body_model=body_model, labels=trainable)
     _mark_written(out / video_rel, decoded.key)
     if open_input(cache, meshes).array("tracked").any():
         if not _written_from(mesh_video, meshes.key + decoded.key):

@@ -46,7 +46,8 @@ STAGE_INPUTS = {
     "flow_samples": ("projection", "flow"),
     "filtering": ("projection", "visibility", "flow_samples"),
     "metrics": ("decode", "mesh_recovery", "projection", "filtering"),
-    "export": ("decode", "mesh_recovery", "projection", "filtering", "metrics"),
+    # not metrics: the export reads none of its figures, so the two run side by side
+    "export": ("decode", "mesh_recovery", "projection", "filtering"),
 }
 
 #: The settings each stage reads: dotted paths into AnnotateConfig.

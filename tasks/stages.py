@@ -96,10 +96,8 @@ def stale_outputs(cache_root, ref: StageRef) -> list[str]:
 
 @task(name="export", **_TASK)
 def export(cache_root: str, source: VideoSource, output_root: str, decoded: StageRef, meshes: StageRef,
-           projected: StageRef, filtered: StageRef, measured: StageRef, config: AnnotateConfig,
-           force: bool = False) -> StageRef:
-    refs = {"decode": decoded, "mesh_recovery": meshes, "projection": projected, "filtering": filtered,
-            "metrics": measured}
+           projected: StageRef, filtered: StageRef, config: AnnotateConfig, force: bool = False) -> StageRef:
+    refs = {"decode": decoded, "mesh_recovery": meshes, "projection": projected, "filtering": filtered}
     ref = _run(cache_root, "export", config, refs, force, source=source, output_root=output_root)
     if ref.hit and stale_outputs(cache_root, ref):
         # a file it reports was removed or overwritten since (e.g. by a run with other settings):
