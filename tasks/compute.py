@@ -109,6 +109,11 @@ def filtering(cache, refs, config):
             "keep": result.keep, "valid_transition": result.valid_transition, "label_visible": label}, {}
 
 
+def _trainable(frames: int, config) -> bool:
+    """Whether a video of ``frames`` frames gets a label file (metrics reports it, export obeys it)."""
+    return frames >= config.export.min_training_frames
+
+
 #: Bins of the exported-track length histogram (labelled-visible frames per track).
 TRACK_LENGTH_BINS = (4, 8, 16, 32, 64, 128, 256, 512, 1 << 30)
 
@@ -124,7 +129,7 @@ def metrics(cache, refs, config):
     tracked = m.array("tracked")
     lengths = label.sum(1)
     minimum = config.export.min_training_frames
-    trainable = T >= minimum
+    trainable = _trainable(T, config)
     return {}, {
         "frames": T, "size_hw": [H, W], "people": int(tracked.shape[0]), "people_per_frame": tracked.sum(0).tolist(),
         "tracks": int(p.group["tracks"].shape[0]), "tracks_kept": int(f.array("keep").sum()),
@@ -182,17 +187,17 @@ def export(cache, refs, config, source, output_root):
     mesh_video = out / "meshes" / f"{name}.mp4"
     frames, fps = _frames(cache, decoded)
     p, f = open_input(cache, refs["projection"]), open_input(cache, refs["filtering"])
-    body_model = open_input(cache, meshes).attrs["body_model"]
-    trainable = frames.shape[0] >= config.export.min_training_frames  # as metrics reports it
+    mesh_entry = open_input(cache, meshes)
     # the video and the mesh overlay depend on decode / mesh recovery only: a filter-only
     # re-run keeps them when their sidecar says they came from the same entries (and match it)
     reuse_video = _written_from(out / video_rel, decoded.key)
     outputs = export_video_labels(out, name, frames, fps, p.array("tracks"), f.array("label_visible"),
                                   config.export, video_relpath=video_rel if reuse_video else None,
                                   person=p.array("person"), vertex=p.array("vertex"),
-                                  body_model=body_model, labels=trainable)
+                                  body_model=mesh_entry.attrs["body_model"],
+                                  labels=_trainable(frames.shape[0], config))
     _mark_written(out / video_rel, decoded.key)
-    if open_input(cache, meshes).array("tracked").any():
+    if mesh_entry.array("tracked").any():
         if not _written_from(mesh_video, meshes.key + decoded.key):
             m = _meshes(cache, meshes, config)
             write_mesh_overlay_video(mesh_video, frames, m.overlay_points(), m.tracked, fps)
