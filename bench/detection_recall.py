@@ -7,8 +7,15 @@ the sampled vertices inside the image) are binned by the share of their sampled 
 renderer shows (the 300 vertices per person bench/mesh_recovery.py tracks; depth and face-id buffers, :func:`anthrotap.synth.referee.rendered_truth`; a
 person alone shows about half, the rest faces away). Tells detection misses from occlusion.
 
+``--crop-ceiling`` also asks whether better proposals could find the people the pass missed: the
+landmark model (:class:`~anthrotap.mesh.detect.CropDetector`, as the crop re-runs use it) runs
+on a square around each person's true box (the renderer's projected vertices, not a detection)
+at several ``crop_scale`` values, for every missed in-view person-frame and, as a check that
+such crops work, for every found one. A miss counts as found when some scale gives landmarks
+whose box centre lies within a third of the person's height of theirs (the match above).
+
     .venv/bin/python bench/detection_recall.py [--scene "crowd 6 line-up"] [--fps 30] [--frames 60] [--detection JSON]
-        [--style face]
+        [--style face] [--crop-ceiling]
 """
 
 import argparse
@@ -23,17 +30,55 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from anthrotap.body import load_body_model  # noqa: E402
 from anthrotap.mesh.boxes import keypoint_boxes  # noqa: E402
-from anthrotap.mesh.detect import DetectionConfig, detect_people  # noqa: E402
+from anthrotap.mesh.detect import CropDetector, DetectionConfig, detect_people  # noqa: E402
 from anthrotap.pipeline import TrackConfig, sample_track_vertices  # noqa: E402
 from anthrotap.synth import SceneConfig, generate_scene, render_scene  # noqa: E402
 from anthrotap.synth.referee import pinhole, rendered_truth  # noqa: E402
 from bench.mesh_recovery import SCENES  # noqa: E402
 
 BINS = ((0.0, 0.15), (0.15, 0.3), (0.3, 0.4), (0.4, 1.01))
+#: crop_scale values tried on the true boxes by --crop-ceiling (the default is 1.4)
+CEILING_SCALES = (1.15, 1.4, 1.8, 2.4)
+
+
+def _match(box, centre, height) -> int:
+    """The scene person whose box centre is within a third of their height of ``box``'s, or -1."""
+    if not np.isfinite(box).all():
+        return -1
+    d = np.hypot(centre[:, 0] - (box[0] + box[2]) / 2, centre[:, 1] - (box[1] + box[3]) / 2)
+    g = int(np.argmin(d))
+    return g if d[g] < height[g] / 3 else -1
+
+
+def crop_ceiling(video, people_xy, in_view, found, config: DetectionConfig) -> dict:
+    """Landmark-model recall on true-box crops (see the module docstring).
+
+    video : (T, H, W, 3) uint8; people_xy : (P, T, Q, 2) projected vertices; in_view, found : (P, T) bool
+    """
+    P, T = found.shape
+    hit = {s: np.zeros((P, T), bool) for s in CEILING_SCALES}
+    runs = {s: CropDetector(video, config.model_copy(update={"crop_scale": s})) for s in CEILING_SCALES}
+    for s, crops in runs.items():
+        with crops:
+            for t in range(T):
+                pts = people_xy[:, t]
+                centre, height = (pts.min(1) + pts.max(1)) / 2, np.ptp(pts[..., 1], axis=1)
+                for g in np.flatnonzero(in_view[:, t]):
+                    (x0, y0), (x1, y1) = pts[g].min(0), pts[g].max(0)
+                    person = crops.detect(t, (x0, y0, x1, y1))
+                    if person is not None and _match(keypoint_boxes(person[0], person[1]), centre, height) == g:
+                        hit[s][g, t] = True
+    missed, kept = in_view & ~found, in_view & found
+    any_scale = np.any(list(hit.values()), axis=0)
+    return {"missed_person_frames": int(missed.sum()),
+            "missed_found_by_scale": {str(s): float(h[missed].mean()) if missed.any() else None for s, h in hit.items()},
+            "missed_found_at_any_scale": float(any_scale[missed].mean()) if missed.any() else None,
+            "found_refound_by_scale": {str(s): float(h[kept].mean()) if kept.any() else None for s, h in hit.items()},
+            "recall_in_view_if_all_those_were_found": float((found | any_scale)[in_view].mean()) if in_view.any() else None}
 
 
 def detection_recall(scene_name: str, fps: float, frames: int, config: DetectionConfig | None = None,
-                     style: str = "person") -> dict:
+                     style: str = "person", ceiling: bool = False) -> dict:
     body = load_body_model()
     scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **SCENES[scene_name]), body)
     video = render_scene(scene, body.rest_vertices, style=style)
@@ -47,17 +92,14 @@ def detection_recall(scene_name: str, fps: float, frames: int, config: Detection
     det = detect_people(video, fps, config or DetectionConfig())
     seconds = time.perf_counter() - t0
     found = np.zeros((P, T), bool)
+    people_xy = np.stack([pinhole(scene.vertices[:, t, ids], K.fx, K.fy, K.cx, K.cy) for t in range(T)], 1)  # (P, T, Q, 2)
     for t in range(T):
-        pts = pinhole(scene.vertices[:, t, ids], K.fx, K.fy, K.cx, K.cy)  # (P, Q, 2)
+        pts = people_xy[:, t]
         centre = (pts.min(1) + pts.max(1)) / 2
         height = np.ptp(pts[..., 1], axis=1)
         for j in range(int(det.count[t])):
-            box = keypoint_boxes(det.keypoints[t, j], det.confidence[t, j])
-            if not np.isfinite(box).all():
-                continue
-            d = np.hypot(centre[:, 0] - (box[0] + box[2]) / 2, centre[:, 1] - (box[1] + box[3]) / 2)
-            g = int(np.argmin(d))
-            if d[g] < height[g] / 3:
+            g = _match(keypoint_boxes(det.keypoints[t, j], det.confidence[t, j]), centre, height)
+            if g >= 0:
                 found[g, t] = True
     out = {"scene": scene_name, "fps": fps, "frames": T, "people": P, "detection_s": round(seconds, 2),
            "person_frames_in_view": int(in_view.sum()), "recall_in_view": float(found[in_view].mean())}
@@ -65,6 +107,8 @@ def detection_recall(scene_name: str, fps: float, frames: int, config: Detection
         m = in_view & (shown >= lo) & (shown < hi)
         out[f"shown {lo:g}-{min(hi, 1):g}"] = {"person_frames": int(m.sum()),
                                                "recall": float(found[m].mean()) if m.any() else None}
+    if ceiling:
+        out["crop_ceiling"] = crop_ceiling(video, people_xy, in_view, found, config or DetectionConfig())
     return out
 
 
@@ -77,9 +121,11 @@ def main():
                         help='DetectionConfig fields, as JSON: \'{"min_detection_confidence": 0.5}\'')
     parser.add_argument("--style", default="person", choices=["person", "face"],
                         help="render style (anthrotap.synth.render.STYLES): 'face' adds hair, eyes, brows and a mouth")
+    parser.add_argument("--crop-ceiling", action="store_true",
+                        help="also run the landmark model on crops of the true boxes (the most better proposals could find)")
     args = parser.parse_args()
-    print(json.dumps(detection_recall(args.scene, args.fps, args.frames, DetectionConfig(**args.detection), args.style),
-                     indent=1))
+    print(json.dumps(detection_recall(args.scene, args.fps, args.frames, DetectionConfig(**args.detection), args.style,
+                                      args.crop_ceiling), indent=1))
 
 
 if __name__ == "__main__":
