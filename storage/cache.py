@@ -34,8 +34,10 @@ import functools
 import hashlib
 import json
 import os
+import queue
 import shutil
 import socket
+import threading
 import time
 import uuid
 from contextlib import contextmanager
@@ -282,14 +284,25 @@ class EntryWriter:
 
     ``write`` stores a whole array; ``append`` grows an array along axis 0 block by block
     (buffered to whole chunks), so a stage can stream frames or flows without holding them.
+    Whole chunks are compressed and written by a second thread while the stage produces the
+    next ones (at most ``pending`` chunks wait; the codecs and the file writes release the GIL),
+    in the order they were appended. A failed write is raised by the next ``append``,
+    ``write`` or ``close``; :meth:`abort` stops the thread without writing what is left.
     """
 
-    def __init__(self, group: zarr.Group):
+    def __init__(self, group: zarr.Group, pending: int = 2):
         self.group = group
         self.attrs: dict = {}
         self._buffers: dict[str, list[np.ndarray]] = {}
+        self._buffered: dict[str, int] = {}
+        self._rows: dict[str, int] = {}  # chunk rows per array (the metadata is not read while the thread writes)
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, pending))
+        self._worker: threading.Thread | None = None
+        self._failure: BaseException | None = None
+        self._aborted = False
 
     def write(self, name: str, value, chunks: tuple | None = None) -> None:
+        self._drain()
         value = np.asarray(value)
         fill = np.nan if value.dtype.kind == "f" else 0
         chunk = chunks or _chunks(value.shape, value.dtype)
@@ -300,29 +313,73 @@ class EntryWriter:
 
     def append(self, name: str, block) -> None:
         """Add ``block`` (n, ...) at the end of array ``name`` (created by the first call)."""
+        self._raise_failure()
         block = np.asarray(block)
         if name not in self._buffers:
+            self._drain()  # arrays are created here, never while the other thread writes
             fill = np.nan if block.dtype.kind == "f" else 0
             rows = _chunks((1 << 30,) + block.shape[1:], block.dtype)[0] if block.ndim > 1 else 1 << 16
             self.group.create_array(name, shape=(0,) + block.shape[1:], dtype=block.dtype,
                                     chunks=(rows,) + tuple(max(1, s) for s in block.shape[1:]), fill_value=fill,
                                     compressors=[_compressor(block.dtype, block.ndim)])
-            self._buffers[name] = []
-        buffer = self._buffers[name]
-        buffer.append(block)
-        arr = self.group[name]
-        if sum(len(b) for b in buffer) >= arr.chunks[0]:
+            self._buffers[name], self._buffered[name], self._rows[name] = [], 0, rows
+        self._buffers[name].append(block)
+        self._buffered[name] += len(block)
+        if self._buffered[name] >= self._rows[name]:
             self._flush(name)
 
     def _flush(self, name: str) -> None:
         buffer = self._buffers[name]
         if buffer:
-            self.group[name].append(np.concatenate(buffer), axis=0)
+            block = np.concatenate(buffer)
             buffer.clear()
+            self._buffered[name] = 0
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._write_chunks, name="anthrotap-cache-write", daemon=True)
+                self._worker.start()
+            self._queue.put((name, block))  # blocks while `pending` chunks wait
+
+    def _write_chunks(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                if self._failure is None and not self._aborted:
+                    name, block = item
+                    self.group[name].append(block, axis=0)
+            except BaseException as exc:  # noqa: BLE001 - raised in the stage's thread
+                self._failure = exc
+            finally:
+                self._queue.task_done()
+
+    def _drain(self) -> None:
+        """Wait until every queued chunk is written; raise a failed write."""
+        if self._worker is not None:
+            self._queue.join()
+        self._raise_failure()
+
+    def _raise_failure(self) -> None:
+        if self._failure is not None:
+            raise self._failure
+
+    def _stop(self) -> None:
+        if self._worker is not None:
+            self._queue.put(None)
+            self._worker.join()
+            self._worker = None
 
     def close(self) -> None:
+        """Write what is buffered and wait for every write (raising a failed one)."""
         for name in self._buffers:
             self._flush(name)
+        self._stop()
+        self._raise_failure()
+
+    def abort(self) -> None:
+        """Stop writing (a failed stage): queued chunks are dropped, the thread has ended on return."""
+        self._aborted = True
+        self._stop()
 
 
 class EntryChecks:
@@ -467,6 +524,7 @@ class StageCache(EntryChecks):
         ``replace``: a committed entry of the same key is replaced (``force``); otherwise it is
         kept and this one discarded (another writer of the same key won)."""
         staging = self.staging_dir / f"{stage}-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex}.zarr"
+        writer = None
         try:
             writer = EntryWriter(zarr.open_group(str(staging), mode="w"))
             yield writer
@@ -480,6 +538,8 @@ class StageCache(EntryChecks):
                                        f"stage {stage!r}: nothing of it was committed and finished stages are "
                                        f"kept; free space and re-run to resume") from exc
         finally:
+            if writer is not None:
+                writer.abort()  # no write of a failed stage may land after the staging folder is gone
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)
 

@@ -384,6 +384,7 @@ class ObjectStageCache(EntryChecks):
         data = f"{self._entry_dir(stage, key)}/{data_name}"
         intent = f"{self.base}/staging/{stage}-{key[:16]}-{writer_id}.json"
         uploaded = committed = False
+        writer = None
         try:
             writer = EntryWriter(zarr.open_group(str(local), mode="w"))
             yield writer
@@ -430,6 +431,8 @@ class ObjectStageCache(EntryChecks):
                     pass
             raise
         finally:
+            if writer is not None:
+                writer.abort()  # no write of a failed stage may land after the staging folder is gone
             shutil.rmtree(local, ignore_errors=True)
 
     def _upload(self, local: Path, data: str, names: list[str], stage: str) -> None:

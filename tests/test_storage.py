@@ -9,7 +9,7 @@ import pytest
 import zarr
 
 from anthrotap.filtering import FilterParams
-from storage import CorruptEntry, StageCache, stage_key
+from storage import CacheFull, CorruptEntry, StageCache, stage_key
 
 
 def test_keys_are_deterministic_and_change_with_every_part():
@@ -195,6 +195,56 @@ def test_a_failing_streamed_write_commits_nothing(tmp_path):
             raise RuntimeError("decoder died")
     assert not cache.exists("decode", "f" * 64)
     assert list(cache.staging_dir.iterdir()) == []
+
+
+def _writer_threads() -> list:
+    return [t for t in threading.enumerate() if t.name == "anthrotap-cache-write" and t.is_alive()]
+
+
+def test_a_stage_failing_while_chunks_are_written_leaves_nothing_behind(tmp_path):
+    """Whole chunks are written by a second thread: a stage that fails with chunks still queued
+    commits nothing, and no write lands in staging after the entry's folder is removed."""
+    cache = StageCache(tmp_path)
+    frames = np.random.default_rng(2).integers(0, 255, (30, 360, 640, 3), dtype=np.uint8)  # 5 chunks
+    with pytest.raises(RuntimeError, match="decoder died"):
+        with cache.writing("decode", "g" * 64) as out:
+            for frame in frames:
+                out.append("frames", frame[None])
+            raise RuntimeError("decoder died")
+    assert not _writer_threads()
+    assert not cache.exists("decode", "g" * 64)
+    assert list(cache.staging_dir.iterdir()) == []
+
+
+@pytest.fixture
+def tiny_fs(tmp_path):
+    """A 2 MB tmpfs (root only): room for small entries, not for a 4 MB chunk of frames."""
+    import subprocess
+
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2048k", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=False)
+
+
+def test_a_chunk_write_failing_in_the_writer_thread_is_a_clear_cache_full(tiny_fs):
+    """The disk fills while the second thread writes a chunk: the stage gets CacheFull (naming the
+    cache), the entry is not committed, an earlier entry stays readable, and the thread has ended."""
+    cache = StageCache(tiny_fs / "cache")
+    cache.put("projection", "p" * 64, {"tracks": np.arange(12.0).reshape(3, 2, 2)})
+    frames = np.random.default_rng(3).integers(0, 255, (12, 360, 640, 3), dtype=np.uint8)  # incompressible
+    with pytest.raises(CacheFull, match=str(tiny_fs)):
+        with cache.writing("decode", "h" * 64) as out:
+            for frame in frames:
+                out.append("frames", frame[None])
+    assert not _writer_threads()
+    assert not cache.exists("decode", "h" * 64)
+    assert list(cache.staging_dir.iterdir()) == []
+    np.testing.assert_array_equal(cache.open("projection", "p" * 64, verify=True).array("tracks"),
+                                  np.arange(12.0).reshape(3, 2, 2))
 
 
 def test_replace_swaps_the_entry_in_and_plain_commit_keeps_the_first(tmp_path):
