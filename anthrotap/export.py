@@ -320,24 +320,35 @@ def write_overlay_video(path, frames, tracks, visible, fps: float, max_tracks: i
 
 
 def draw_mesh_points(frame, points, person, colours, alpha: float = 0.5) -> np.ndarray:
-    """Blend projected mesh points over a frame, one colour per person.
+    """Blend projected mesh points over a frame, one colour per person: each point's pixel and
+    its right, lower and lower-right neighbours become ``alpha`` times the per-channel maximum of
+    their upper-left 2x2 block in the frame with the points drawn (a 2x2 dilation), plus
+    ``1 - alpha`` times the frame.
 
     frame : (H, W, 3) uint8 RGB; points : (M, 2) pixel xy (NaN skipped); person : (M,) int;
-    colours : (P, 3) uint8.
+    colours : (P, 3) uint8. Only the box around the points (grown by 2 px, all a 2x2 dilation
+    reads) is worked on: people cover a fraction of the frame.
     """
     H, W = frame.shape[:2]
     ok = np.isfinite(points).all(-1)
     xy = np.round(points[ok]).astype(np.int64)
     inside = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
     xy, who = xy[inside], np.asarray(person)[ok][inside]
-    layer = frame.copy()
-    layer[xy[:, 1], xy[:, 0]] = colours[who]
-    layer = cv2.dilate(layer, np.ones((2, 2), np.uint8)) if len(xy) else layer
-    mask = np.zeros((H, W), bool)
-    mask[xy[:, 1], xy[:, 0]] = True
-    mask = cv2.dilate(mask.astype(np.uint8), np.ones((2, 2), np.uint8)).astype(bool)
     out = frame.copy()
-    out[mask] = (alpha * layer[mask] + (1 - alpha) * frame[mask]).astype(np.uint8)
+    if not len(xy):
+        return out
+    x0, y0 = max(int(xy[:, 0].min()) - 2, 0), max(int(xy[:, 1].min()) - 2, 0)
+    x1, y1 = min(int(xy[:, 0].max()) + 3, W), min(int(xy[:, 1].max()) + 3, H)
+    sub = frame[y0:y1, x0:x1]
+    col, row = xy[:, 0] - x0, xy[:, 1] - y0
+    kernel = np.ones((2, 2), np.uint8)
+    layer = sub.copy()
+    layer[row, col] = colours[who]
+    layer = cv2.dilate(layer, kernel)
+    mask = np.zeros(sub.shape[:2], np.uint8)
+    mask[row, col] = 1
+    mask = cv2.dilate(mask, kernel).astype(bool)
+    out[y0:y1, x0:x1][mask] = (alpha * layer[mask] + (1 - alpha) * sub[mask]).astype(np.uint8)
     return out
 
 

@@ -180,3 +180,43 @@ def test_frames_read_ahead_arrive_in_order_and_a_read_error_surfaces_at_its_fram
             got.append(int(frame[0, 0, 0]))
     assert got == list(range(17))
     assert [int(f[0, 0, 0]) for f in _read_ahead(np.arange(5, dtype=np.uint8).reshape(5, 1, 1, 1) * np.ones((1, 2, 2, 3), np.uint8))] == [0, 1, 2, 3, 4]
+
+
+def _mesh_points_reference(frame, points, person, colours, alpha=0.5):
+    """draw_mesh_points written out over the whole frame, pixel by pixel (the referee)."""
+    H, W = frame.shape[:2]
+    layer = frame.astype(np.int64)
+    drawn = np.zeros((H, W), bool)
+    for (x, y), p in zip(points, person):
+        if np.isfinite(x) and np.isfinite(y):
+            c, r = int(np.round(x)), int(np.round(y))
+            if 0 <= c < W and 0 <= r < H:
+                layer[r, c] = colours[p]
+                drawn[r, c] = True
+    out = frame.copy()
+    for r in range(H):
+        for c in range(W):
+            block = [(rr, cc) for rr in (r - 1, r) for cc in (c - 1, c) if rr >= 0 and cc >= 0]
+            if any(drawn[rr, cc] for rr, cc in block):
+                top = np.max([layer[rr, cc] for rr, cc in block], axis=0)
+                out[r, c] = (alpha * top + (1 - alpha) * frame[r, c]).astype(np.uint8)
+    return out
+
+
+def test_mesh_points_blend_matches_the_whole_frame_dilation():
+    """The mesh overlay works on the box around the points only: the pixels are those of the
+    2x2 dilation over the whole frame, points at the frame's edges, outside it and NaN included."""
+    from anthrotap.export import draw_mesh_points
+
+    rng = np.random.default_rng(4)
+    frame = rng.integers(0, 255, (31, 45, 3), dtype=np.uint8)
+    colours = np.array([[255, 40, 0], [10, 200, 250]], np.uint8)
+    points = np.concatenate([rng.uniform([10, 8], [30, 20], (25, 2)),
+                             [[0, 0], [44, 30], [44.4, 12], [0.2, 30.4], [-3, 5], [46, 2], [np.nan, 4], [20, 31.6]]])
+    person = rng.integers(0, 2, len(points))
+    np.testing.assert_array_equal(draw_mesh_points(frame, points, person, colours),
+                                  _mesh_points_reference(frame, points, person, colours))
+    one = np.array([[12.0, 9.0], [13.0, 9.0]])  # a box away from every edge
+    np.testing.assert_array_equal(draw_mesh_points(frame, one, [1, 1], colours, alpha=0.3),
+                                  _mesh_points_reference(frame, one, [1, 1], colours, alpha=0.3))
+    np.testing.assert_array_equal(draw_mesh_points(frame, np.full((3, 2), np.nan), [0, 0, 0], colours), frame)

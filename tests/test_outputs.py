@@ -9,6 +9,7 @@ import pickle
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,3 +163,28 @@ def test_cli_tapvid_writes_clip_and_dataset_pickles(server, clip, tmp_path):
                                atol=1e-3)
     with open(out / "tapvid" / "clip.pkl", "rb") as fh:
         assert list(pickle.load(fh)) == ["clip"]
+
+
+def test_a_mesh_overlay_that_cannot_be_written_fails_the_video_and_resumes(server, clip, tmp_path):
+    """The mesh overlay is drawn in a thread beside the other files. When it cannot be written
+    (here: ``meshes`` is a file), the video fails with that error, no export entry is
+    committed and no drawing thread is left; once the folder can be made, a re-run writes
+    every output from the cached stages."""
+    import threading
+
+    from flows.annotate import annotate
+
+    params = _params([clip], tmp_path)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "meshes").write_text("not a folder")
+    failed = annotate(params)
+    assert failed["videos"] == [] and len(failed["failed"]) == 1
+    assert "meshes" in failed["failed"][0]["error"], failed["failed"][0]["error"]
+    assert not [t for t in threading.enumerate() if t.name.startswith("anthrotap-mesh-overlay") and t.is_alive()]
+    assert not [r for r in StageCache(params.cache_root).entries() if r["stage"] == "export"]
+    (tmp_path / "out" / "meshes").unlink()
+    row = annotate(params)["videos"][0]
+    assert row["cache_hit"]["filtering"] and not row["cache_hit"]["export"]
+    for kind in ("video", "labels", "overlay", "mesh_overlay"):
+        assert Path(row["outputs"][kind]).is_file(), kind
+    assert_labels_match_entries(row, params.cache_root, params.config)
