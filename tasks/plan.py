@@ -91,7 +91,7 @@ UNUSED_BY_BACKEND = {
 
 #: Settings naming a file that the stage reads: keyed by the file's content hash, not its path.
 CONTENT_KEYED = ("mesh_recovery.precomputed_path", "mesh_recovery.smpl_model_path", "flow.precomputed_path",
-                 "flow.raft_weights")
+                 "flow.raft_weights", "mesh_recovery.detection.landmark_model_path")
 
 #: Stages that pose meshes with the Anny body model (its model file is part of their code).
 _POSES_ANNY = ("mesh_recovery", "projection", "visibility", "export")
@@ -125,7 +125,7 @@ def _selected(config: AnnotateConfig) -> dict:
         stage, *rest = dotted.split(".")
         node = tree[stage]
         for part in rest[:-1]:
-            node = node[part]
+            node = node.get(part, {})  # a parent removed as unused by the backend: nothing to key
         if rest[-1] in node:
             node[rest[-1]] = None if path is None else {"sha256": _content(path, dotted)}
     return tree
@@ -180,7 +180,8 @@ def model_files(stage: str, config: AnnotateConfig) -> dict[str, str]:
         if config.mesh_recovery.detection.runtime == "litert":  # the wheel's tflite files, read directly
             from anthrotap.mesh.blazepose import model_files as blazepose_files
 
-            files.update({f"blazepose/{p.name}": str(p) for p in blazepose_files()})
+            files.update({f"blazepose/{p.name}": str(p)
+                          for p in blazepose_files(config.mesh_recovery.detection.landmark_model_path)})
     return files
 
 

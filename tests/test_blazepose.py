@@ -110,3 +110,39 @@ def test_litert_pass_follows_rendered_person(body):
         assert pool.best(t, boxes[int(np.argmax([box_iou(b, truth) for b in boxes]))], 0.5) is not None, t
     # landmark boxes (joints) sit inside the vertex box: measured IoU median ~0.75
     assert np.median(ious) > 0.6 and min(ious) > 0.4, np.round(ious, 2)
+
+
+def test_a_landmark_model_file_of_ones_own_is_used_and_checked(images, tmp_path):
+    """``detection.landmark_model_path``: a landmark model given as a file (here the wheel's own
+    model copied elsewhere, a real model) is the one that runs: the same landmarks as the
+    default. A file that is not a BlazePose landmark model (the detector, bytes that are no
+    model, a missing file) fails at load, naming the file and what is wrong."""
+    import shutil
+
+    from anthrotap.errors import InputError
+    from anthrotap.mesh.blazepose import model_files
+
+    detector, full = model_files()
+    mine = tmp_path / "my_landmarks.tflite"
+    shutil.copyfile(full, mine)
+    assert model_files(mine) == (detector, mine)
+    default = D._litert(D.DetectionConfig(), threads=1)
+    given = D._litert(D.DetectionConfig(landmark_model_path=mine), threads=1)
+    found = 0
+    for img in images[-4:]:  # real Sports2D frames
+        a, b = default.find(img, 2), given.find(img, 2)
+        assert len(a) == len(b)
+        for p, q in zip(a, b):
+            np.testing.assert_array_equal(p.xy, q.xy)
+        found += len(a)
+    assert found >= 2
+    with pytest.raises(InputError, match=r"pose_detection\.tflite: not a BlazePose landmark model"):
+        BlazePose(landmark_model=detector)
+    junk = tmp_path / "junk.tflite"
+    junk.write_bytes(b"not a model" * 100)
+    with pytest.raises(InputError, match=r"junk\.tflite: not a TFLite model"):
+        BlazePose(landmark_model=junk)
+    with pytest.raises(InputError, match=r"missing\.tflite: the landmark model named by detection.landmark_model_path"):
+        BlazePose(landmark_model=tmp_path / "missing.tflite")
+    with pytest.raises(ValueError, match="LiteRT runtime only"):
+        D.DetectionConfig(runtime="mediapipe", landmark_model_path=mine)

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import AnthroTAPError
+from ..errors import AnthroTAPError, InputError
 
 __all__ = ["Roi", "Pose", "BlazePose", "model_files"]
 
@@ -29,8 +29,15 @@ _LMK_SIZE = 256
 _N_ALL = 39  # 33 body landmarks + 6 auxiliary (33: hip centre, 34: body-circle point, ...)
 
 
-def model_files() -> tuple[Path, Path]:
-    """(detector, landmark model) tflite files inside the installed mediapipe wheel."""
+#: (name, shape) of the landmark model's outputs, in the order read: 39 landmarks x 5, the pose
+#: flag, the segmentation logits, the heatmaps of the 39 landmarks, 39 world landmarks x 3
+_LMK_OUTPUTS = (("Identity", (1, 195)), ("Identity_1", (1, 1)), ("Identity_2", (1, 256, 256, 1)),
+                ("Identity_3", (1, 64, 64, 39)), ("Identity_4", (1, 117)))
+
+
+def model_files(landmark_model=None) -> tuple[Path, Path]:
+    """(detector, landmark model) tflite files: both inside the installed mediapipe wheel, or the
+    landmark model given (a file of the same interface, e.g. ``pose_landmark_heavy.tflite``)."""
     # found, not imported: importing mediapipe costs ~0.5 s (it pulls in matplotlib), and the LiteRT
     # runtime needs only these two files
     spec = importlib.util.find_spec("mediapipe")
@@ -41,7 +48,23 @@ def model_files() -> tuple[Path, Path]:
     for file in files:
         if not file.is_file():
             raise AnthroTAPError(f"{file}: missing from the mediapipe package (need mediapipe 0.10.14)")
+    if landmark_model is not None:
+        given = Path(landmark_model)
+        if not given.is_file():
+            raise InputError(f"{given}: the landmark model named by detection.landmark_model_path does not exist")
+        files = (files[0], given)
     return files
+
+
+def _landmark_input(interpreter, path) -> int:
+    """The input index of a landmark model, checked to take one 256x256 RGB float image."""
+    inputs = interpreter.get_input_details()
+    if len(inputs) != 1 or tuple(int(v) for v in inputs[0]["shape"]) != (1, _LMK_SIZE, _LMK_SIZE, 3) or \
+            np.dtype(inputs[0]["dtype"]) != np.float32:
+        raise InputError(f"{path}: not a BlazePose landmark model: input "
+                         f"{[(tuple(int(v) for v in d['shape']), np.dtype(d['dtype']).name) for d in inputs]}, "
+                         f"expected one (1, {_LMK_SIZE}, {_LMK_SIZE}, 3) float32 image")
+    return inputs[0]["index"]
 
 
 def _anchors() -> np.ndarray:
@@ -130,23 +153,30 @@ class BlazePose:
     which a ROI holds nobody.
     """
 
-    def __init__(self, threads: int = 1, min_detection: float = 0.3, min_presence: float = 0.3):
+    def __init__(self, threads: int = 1, min_detection: float = 0.3, min_presence: float = 0.3,
+                 landmark_model=None):
         try:
             from ai_edge_litert.interpreter import Interpreter
         except ImportError as exc:
             raise AnthroTAPError("ai-edge-litert is not installed; run scripts/setup.sh") from exc
-        detector, landmarks = model_files()
+        detector, landmarks = model_files(landmark_model)
         self.min_detection, self.min_presence = float(min_detection), float(min_presence)
         self._det = Interpreter(model_path=str(detector), num_threads=int(threads))
-        self._lmk = Interpreter(model_path=str(landmarks), num_threads=int(threads))
+        try:
+            self._lmk = Interpreter(model_path=str(landmarks), num_threads=int(threads))
+        except (ValueError, RuntimeError) as exc:
+            raise InputError(f"{landmarks}: not a TFLite model that LiteRT can load ({exc})") from None
         for it in (self._det, self._lmk):
             it.allocate_tensors()
         self._det_in = self._det.get_input_details()[0]["index"]
-        self._lmk_in = self._lmk.get_input_details()[0]["index"]
+        self._lmk_in = _landmark_input(self._lmk, landmarks)
         det_out = {d["name"]: d["index"] for d in self._det.get_output_details()}
-        lmk_out = {d["name"]: d["index"] for d in self._lmk.get_output_details()}
+        lmk_out = {d["name"]: (d["index"], tuple(int(v) for v in d["shape"])) for d in self._lmk.get_output_details()}
+        if any(lmk_out.get(name, (None, None))[1] != shape for name, shape in _LMK_OUTPUTS):
+            raise InputError(f"{landmarks}: not a BlazePose landmark model: outputs "
+                             f"{sorted((k, v[1]) for k, v in lmk_out.items())}, expected {list(_LMK_OUTPUTS)}")
         self._det_boxes, self._det_scores = det_out["Identity"], det_out["Identity_1"]
-        self._lmk_ids = [lmk_out[f"Identity{s}"] for s in ("", "_1", "_2", "_3", "_4")]
+        self._lmk_ids = [lmk_out[name][0] for name, _ in _LMK_OUTPUTS]
         self._anchors = _anchors()
 
     # -- detector ---------------------------------------------------------------------------

@@ -17,11 +17,12 @@ silhouettes of the fit then cost no extra model runs.
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .._checks import as_frames
 from .._process import worker_threads
@@ -92,8 +93,21 @@ class DetectionConfig(BaseModel):
         "smooths each person's landmarks and undoes brief left-right swaps) or 'mediapipe' (its Tasks "
         "PoseLandmarker graph: VIDEO pass, tiles and crops through the IMAGE-mode landmarker; the default before "
         "2026-12-15). docs/mesh_recovery.md compares them")
+    landmark_model_path: Path | None = Field(None, description=(
+        "LiteRT runtime: a BlazePose landmark model (.tflite, the interface of mediapipe's: one 256x256 RGB "
+        "image in; landmarks, pose flag, segmentation, heatmaps, world landmarks out) in place of the mediapipe "
+        "wheel's pose_landmark_full, e.g. pose_landmark_heavy.tflite or pose_landmark_lite.tflite from the npm "
+        "package @mediapipe/pose 0.5.1675469404 (Apache-2.0). Keyed by content. Heavy against full on the "
+        "renders: single-person vertex error 2.67 -> 2.12 px at 256, no mirrored frames, detection ~5x slower "
+        "(docs/mesh_recovery.md, '2026-12-21')"))
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
+
+    @model_validator(mode="after")
+    def _landmark_model_needs_litert(self):
+        if self.landmark_model_path is not None and self.runtime != "litert":
+            raise ValueError("landmark_model_path is read by the LiteRT runtime only (runtime='litert')")
+        return self
 
 
 @dataclass
@@ -253,7 +267,8 @@ def _people(result, scale_xy: np.ndarray, offset_xy: np.ndarray) -> list:
 def _litert(config: DetectionConfig, threads: int | None = None):
     from .blazepose import BlazePose
 
-    return BlazePose(threads or worker_threads(), config.min_detection_confidence, config.min_presence_confidence)
+    return BlazePose(threads or worker_threads(), config.min_detection_confidence, config.min_presence_confidence,
+                     config.landmark_model_path)
 
 
 def _in_frame(pose, k: float, ox: float, oy: float, keep_mask: bool):
