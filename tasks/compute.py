@@ -11,6 +11,7 @@ stages that stream (decode, flow).
 import json
 import os
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -192,31 +193,24 @@ def export(cache, refs, config, source, output_root):
     # re-run keeps them when their sidecar says they came from the same entries (and match it)
     reuse_video = _written_from(out / video_rel, decoded.key)
     anyone = bool(mesh_entry.array("tracked").any())
-    drawing = None
-    if anyone and not _written_from(mesh_video, meshes.key + decoded.key):
-        # the mesh overlay (posing, drawing, encoding) beside the other files: each encoder keeps one core
-        from concurrent.futures import ThreadPoolExecutor
+    redraw = anyone and not _written_from(mesh_video, meshes.key + decoded.key)
 
-        def draw_meshes():
-            m = _meshes(cache, meshes, config)
-            own_frames, _ = _frames(cache, decoded)  # a reader of its own: the two threads read apart
-            write_mesh_overlay_video(mesh_video, own_frames, m.overlay_points(), m.tracked, fps)
+    def draw_meshes():
+        m = _meshes(cache, meshes, config)
+        own_frames, _ = _frames(cache, decoded)  # a reader of its own: the two threads read apart
+        write_mesh_overlay_video(mesh_video, own_frames, m.overlay_points(), m.tracked, fps)
 
-        pool = ThreadPoolExecutor(1, thread_name_prefix="anthrotap-mesh-overlay")
-        drawing = pool.submit(draw_meshes)
-        pool.shutdown(wait=False)
-    try:
+    # the mesh overlay (posing, drawing, encoding) beside the other files: each encoder keeps one
+    # core; leaving the block waits for it on every path
+    with ThreadPoolExecutor(1, thread_name_prefix="anthrotap-mesh-overlay") as pool:
+        drawing = pool.submit(draw_meshes) if redraw else None
         outputs = export_video_labels(out, name, frames, fps, p.array("tracks"), f.array("label_visible"),
                                       config.export, video_relpath=video_rel if reuse_video else None,
                                       person=p.array("person"), vertex=p.array("vertex"),
                                       body_model=mesh_entry.attrs["body_model"],
                                       labels=_trainable(frames.shape[0], config))
-    finally:
-        if drawing is not None:  # never return (or fail) while the mesh overlay is still being written
-            mesh_error = drawing.exception()
     if drawing is not None:
-        if mesh_error is not None:
-            raise mesh_error
+        drawing.result()  # its failure fails the video
         _mark_written(mesh_video, meshes.key + decoded.key)
     _mark_written(out / video_rel, decoded.key)
     if anyone:

@@ -99,7 +99,7 @@ class DetectionConfig(BaseModel):
         "wheel's pose_landmark_full, e.g. pose_landmark_heavy.tflite or pose_landmark_lite.tflite from the npm "
         "package @mediapipe/pose 0.5.1675469404 (Apache-2.0). Keyed by content. Heavy against full on the "
         "renders: single-person vertex error 2.67 -> 2.12 px at 256, no mirrored frames, detection several times slower "
-        "(docs/mesh_recovery.md, '2026-12-21')"))
+        "(docs/mesh_recovery.md, '2026-12-21, later')"))
     crop_scale: float = Field(1.4, ge=1.0, description="crop side / person box side for the re-run")
     crop_side: int = Field(384, ge=64, description="crops are resized to this side")
 
