@@ -13,6 +13,7 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
+from prefect.utilities.annotations import quote
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from anthrotap.annotate import AnnotateConfig
@@ -98,7 +99,10 @@ def _per_video_flow(concurrency: int):
     """:func:`annotate_one` with a task runner of ``concurrency`` threads. Built once per value:
     ``with_options`` costs about 0.2 s (measured in a filter-only re-run's profile), and Prefect
     duplicates the runner for every flow run, so one object serves them all."""
-    return annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=concurrency))
+    # the parameters come from a validated AnnotateParameters: validating them again per video
+    # is skipped (users calling annotate_one themselves keep the validation)
+    return annotate_one.with_options(task_runner=ThreadPoolTaskRunner(max_workers=concurrency),
+                                     validate_parameters=False)
 
 
 @task(name="annotate-video", cache_policy=NO_CACHE)
@@ -129,6 +133,8 @@ def _pipeline(source: VideoSource, params: AnnotateParameters, inline: bool) -> 
     root, cfg = params.cache_root, params.config
     force = set(params.force) | {d for s in params.force for d in downstream(s)}  # what follows a forced stage
     call = (lambda t: t.fn) if inline else (lambda t: t)
+    if not inline:  # Prefect walks every task argument looking for futures; the settings hold none
+        cfg = quote(cfg)
     d = call(decode)(root, source, cfg, "decode" in force)
     beside = not inline and params.concurrency > 1
     if beside:
