@@ -201,6 +201,25 @@ def test_fit_to_exact_keypoints_recovers_the_meshes(body, exact_fit):
     assert np.nanmedian(fit.residual_px) < 3.0
 
 
+def test_fit_to_2d_keypoints_alone_recovers_the_meshes(body, keypoint_model):
+    """A detector with 2D keypoints only (MoveNet's 17 COCO keypoints, no world landmarks): the fit
+    starts from the upright rest pose, turned as the 2D shoulders say, and still lands on the
+    bodies in the image."""
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=16, seed=3), body)
+    P, T = scene.vertices.shape[:2]
+    k3 = np.stack([keypoint_model.from_vertices(scene.vertices[p]) for p in range(P)])
+    k2, _ = project(k3, scene.intrinsics)
+    conf = np.ones(k2.shape[:3], np.float32)
+    k2[..., 17:, :], conf[..., 17:] = np.nan, 0.0  # the COCO 17 only: no heels or toes
+    world = np.full(k3.shape, np.nan, np.float32)
+    fit = fit_people(k2, conf, world, np.ones((P, T), bool), np.ones((P, T), bool), scene.intrinsics, body)
+    assert fit.fitted.all()
+    for p in range(P):
+        verts = body.posed_vertices(fit.body_pose[p], fit.phenotype[p:p + 1], fit.global_orient[p], fit.transl[p])
+        e = np.linalg.norm(project(verts, scene.intrinsics)[0] - project(scene.vertices[p], scene.intrinsics)[0], axis=-1)
+        assert np.median(e) * 256 / max(scene.intrinsics.width, scene.intrinsics.height) < 2.0  # px at the 256 scale
+
+
 def test_shape_is_one_per_track_and_gaps_and_bad_frames_are_reported(exact_fit):
     scene, fit, observed = exact_fit
     assert fit.phenotype.shape == (2, 6) and ((fit.phenotype > 0) & (fit.phenotype < 1)).all()

@@ -18,7 +18,9 @@ people weigh alike):
   hold at ``smoothing_fps`` and scale with the square of the frame rate (``FitConfig.at_rate``);
 - shape prior: Gaussian around the mean phenotype (an average-height prior).
 Initialisation: weak-perspective fit of the world landmarks to the 2D keypoints (depth and root
-position) and Kabsch alignment of the rest keypoints to them (orientation). Two starts per
+position) and Kabsch alignment of the rest keypoints to them (orientation); where a frame has no
+world landmarks (a 2D-only detector), the upright rest keypoints stand in for them, turned to
+face the way the 2D shoulders say (depth then rests on the mean body size). Two starts per
 frame for the orientation (the Kabsch one and the same turned 180 degrees about the body axis)
 are optimised per frame; the better one seeds the joint fit of the whole track.
 """
@@ -53,6 +55,7 @@ POSE_STD = {
         ("lowerleg01", 0.35), ("lowerleg02", 0.1), ("foot", 0.2))},
 }
 _HIPS = (FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip"))
+_SHOULDERS = (FIT_NAMES.index("left_shoulder"), FIT_NAMES.index("right_shoulder"))
 
 
 class FitConfig(BaseModel):
@@ -158,10 +161,28 @@ def _initial_pose(kp2d, conf, world, ok, rest_kp, K: Intrinsics, min_conf):
     """Per observed frame: rotation (3,3) and root translation from a weak-perspective fit.
 
     kp2d (K,2), conf (K,), world (K,3) hip-centred metres, rest_kp (K,3) hip-centred rest keypoints.
+    A frame without world landmarks (a detector that gives 2D keypoints only) starts from the rest
+    pose, upright, turned to face the way the 2D shoulders (or hips) say; the fit's second start
+    turned 180 degrees covers the other way.
     """
-    use = ok & (conf >= min_conf) & np.isfinite(world).all(-1)
+    has_world = np.isfinite(world).all(-1)
+    use = ok & (conf >= min_conf) & has_world
     if use.sum() < 3:
-        use = ok & np.isfinite(world).all(-1)
+        use = ok & has_world
+    R = None
+    if use.sum() < 3:
+        use = ok & (conf >= min_conf)
+        if use.sum() < 3:
+            use = ok.copy()
+        if use.sum() < 2:
+            return np.eye(3), np.full(3, np.nan)
+        R = np.eye(3)
+        for left, right in (_SHOULDERS, _HIPS):
+            if use[left] and use[right]:
+                if np.sign(kp2d[left, 0] - kp2d[right, 0]) != np.sign(rest_kp[left, 0] - rest_kp[right, 0]):
+                    R = _rot_y(math.pi)
+                break
+        world = rest_kp @ R.T
     w = np.maximum(conf[use], 1e-3)
     Wxy, x = world[use, :2], kp2d[use]
     mw, mx = (Wxy * w[:, None]).sum(0) / w.sum(), (x * w[:, None]).sum(0) / w.sum()
@@ -172,7 +193,8 @@ def _initial_pose(kp2d, conf, world, ok, rest_kp, K: Intrinsics, min_conf):
     f = (K.fx + K.fy) / 2
     z = f / scale
     hip = np.array([(hip_px[0] - K.cx) * z / K.fx, (hip_px[1] - K.cy) * z / K.fy, z])
-    R = _kabsch(rest_kp[use], world[use], w)
+    if R is None:
+        R = _kabsch(rest_kp[use], world[use], w)
     return R, hip
 
 
@@ -345,7 +367,8 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     hip0 = np.full((B, 3), np.nan)
     for i in range(B):
         if c2d[i].max() > 0:
-            R0[i], hip0[i] = _initial_pose(x2d[i], c2d[i], w3d[i], c2d[i] > 0, rest_c, K, config.min_confidence)
+            known = np.where(np.isfinite(wl[rp[i], rt[i]]).all(-1)[:, None], w3d[i], np.nan)  # NaN: no world landmark
+            R0[i], hip0[i] = _initial_pose(x2d[i], c2d[i], known, c2d[i] > 0, rest_c, K, config.min_confidence)
     for p in people:
         sel = np.flatnonzero(rp == p)
         good = sel[np.isfinite(hip0[sel]).all(-1)]
