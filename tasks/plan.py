@@ -83,6 +83,9 @@ UNUSED_BY_BACKEND = {
     ("mesh_recovery.backend", "precomputed"): _FIT_ONLY + ("mesh_recovery.oracle",),
     ("mesh_recovery.backend", "oracle"): _FIT_ONLY + ("mesh_recovery.precomputed_path",
                                                       "mesh_recovery.smpl_model_path"),
+    ("mesh_recovery.detection.multipose_model_path", None): ("mesh_recovery.detection.multipose_scale",
+                                                            "mesh_recovery.detection.multipose_every",
+                                                            "mesh_recovery.detection.multipose_min_score"),
     ("visibility.backend", "embree"): ("visibility.device",),
     ("flow.backend", "dis"): ("flow.precomputed_path", "flow.raft_weights", "flow.raft_iterations", "flow.raft_device"),
     ("flow.backend", "precomputed"): ("flow.preset", "flow.raft_weights", "flow.raft_iterations", "flow.raft_device"),
@@ -91,7 +94,8 @@ UNUSED_BY_BACKEND = {
 
 #: Settings naming a file that the stage reads: keyed by the file's content hash, not its path.
 CONTENT_KEYED = ("mesh_recovery.precomputed_path", "mesh_recovery.smpl_model_path", "flow.precomputed_path",
-                 "flow.raft_weights", "mesh_recovery.detection.landmark_model_path")
+                 "flow.raft_weights", "mesh_recovery.detection.landmark_model_path",
+                 "mesh_recovery.detection.multipose_model_path")
 
 #: Stages that pose meshes with the Anny body model (its model file is part of their code).
 _POSES_ANNY = ("mesh_recovery", "projection", "visibility", "export")
@@ -144,6 +148,11 @@ def _content(path, setting: str) -> str:
         return hashlib.sha256(json.dumps(listing).encode()).hexdigest()
     if not path.is_file():
         raise InputError(f"{path}: the file named by setting {setting} does not exist")
+    if setting == "mesh_recovery.detection.multipose_model_path":  # a TF.js model.json: its weight files count too
+        from anthrotap.mesh.tfjs_graph import weight_files
+
+        listing = [file_digest(path)] + [(f.name, file_digest(f)) for f in weight_files(path)]  # not the json's name
+        return hashlib.sha256(json.dumps(listing).encode()).hexdigest()
     return file_digest(path)
 
 

@@ -8,17 +8,7 @@ import pytest
 from anthrotap.errors import InputError
 from anthrotap.mesh.movenet import MoveNetMultiPose
 
-from tfjs_models import write_model as _write_model
-
-
-def _fixed_output_model(folder, y: np.ndarray):
-    nodes = [{"name": "input", "op": "Placeholder", "attr": {"dtype": {"type": "DT_INT32"}}},
-             {"name": "asfloat", "op": "Cast", "input": ["input"], "attr": {"DstT": {"type": "DT_FLOAT"}}},
-             {"name": "total", "op": "Sum", "input": ["asfloat", "axes"], "attr": {"keep_dims": {"b": False}}},
-             {"name": "nothing", "op": "Mul", "input": ["total", "zero"]},
-             {"name": "Identity", "op": "AddV2", "input": ["y", "nothing"]}]
-    return _write_model(folder, nodes, {"axes": np.array([0, 1, 2, 3], np.int32), "zero": np.array(0, np.float32),
-                                        "y": y}, ["Identity:0"])
+from tfjs_models import fixed_output_model as _fixed_output_model
 
 
 def test_people_come_back_in_frame_pixels_and_low_scores_are_dropped(tmp_path):

@@ -34,3 +34,14 @@ def write_model(folder, nodes, consts: dict, outputs: list[str], float16: bool =
     path = folder / "model.json"
     path.write_text(json.dumps(model))
     return path
+
+
+def fixed_output_model(folder, y: np.ndarray):
+    """A graph model (int32 image in) whose output is ``y`` whatever the image (it still reads it)."""
+    nodes = [{"name": "input", "op": "Placeholder", "attr": {"dtype": {"type": "DT_INT32"}}},
+             {"name": "asfloat", "op": "Cast", "input": ["input"], "attr": {"DstT": {"type": "DT_FLOAT"}}},
+             {"name": "total", "op": "Sum", "input": ["asfloat", "axes"], "attr": {"keep_dims": {"b": False}}},
+             {"name": "nothing", "op": "Mul", "input": ["total", "zero"]},
+             {"name": "Identity", "op": "AddV2", "input": ["y", "nothing"]}]
+    return write_model(folder, nodes, {"axes": np.array([0, 1, 2, 3], np.int32), "zero": np.array(0, np.float32),
+                                        "y": y}, ["Identity:0"])

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from anthrotap.errors import InputError
 
-__all__ = ["TfjsGraph", "load_graph_model", "SUPPORTED_OPS"]
+__all__ = ["TfjsGraph", "load_graph_model", "weight_files", "SUPPORTED_OPS"]
 
 _DTYPES = {"DT_FLOAT": np.float32, "DT_INT32": np.int32, "DT_BOOL": np.bool_, "DT_INT64": np.int64}
 _MANIFEST_DTYPES = {"float32": np.float32, "int32": np.int32, "bool": np.bool_, "float16": np.float16,
@@ -408,6 +408,18 @@ class TfjsGraph:
             v = values[base]
             out[o] = v[int(idx or 0)] if isinstance(v, list) else v
         return out
+
+
+def weight_files(path) -> list[Path]:
+    """The weight files a TF.js ``model.json`` names (beside it), that exist; [] for a file that
+    is no such model (its loading reports the problem)."""
+    path = Path(path)
+    try:
+        manifest = json.loads(path.read_text()).get("weightsManifest", [])
+        names = [p for group in manifest for p in group["paths"]]
+    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+        return []
+    return [path.parent / n for n in names if (path.parent / n).is_file()]
 
 
 def load_graph_model(path) -> TfjsGraph:
