@@ -43,7 +43,8 @@ class DetectionConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    num_poses: int = Field(6, ge=1, le=20, description="most people detected per frame")
+    num_poses: int = Field(6, ge=1, le=20, description="most people BlazePose detects per frame (with "
+                           "multipose_model_path, MoveNet's people come on top)")
     min_detection_confidence: float = Field(0.3, ge=0, le=1)
     min_presence_confidence: float = Field(0.3, ge=0, le=1)
     min_tracking_confidence: float = Field(0.3, ge=0, le=1)
