@@ -166,8 +166,8 @@ def detection_recall(scene_name: str, fps: float, frames: int, config: Detection
         from anthrotap.mesh.keypoints import KeypointModel
 
         km = KeypointModel(body)
-        truth_kp = np.stack([np.stack([pinhole(km.from_vertices(scene.vertices[p, t][None])[0, :17], K.fx, K.fy,
-                                               K.cx, K.cy) for t in range(T)]) for p in range(P)])  # (P, T, 17, 2)
+        truth_kp = np.stack([pinhole(km.from_vertices(scene.vertices[p])[:, :17], K.fx, K.fy, K.cx, K.cy)
+                             for p in range(P)])  # (P, T, 17, 2)
     blaze_err = np.full((P, T), np.nan)
     for t in range(T):
         pts = people_xy[:, t]

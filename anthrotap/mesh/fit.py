@@ -353,7 +353,8 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     x2d = np.nan_to_num(kp[rp, rt]).astype(np.float32)
     c2d = np.where(observed[rp, rt][:, None] & np.isfinite(kp[rp, rt]).all(-1), conf[rp, rt], 0).astype(np.float32)
     w3d = np.nan_to_num(wl[rp, rt]).astype(np.float32)
-    c3d = np.where(np.isfinite(wl[rp, rt]).all(-1), c2d, 0).astype(np.float32)
+    has_world = np.isfinite(wl[rp, rt]).all(-1)  # (B, K)
+    c3d = np.where(has_world, c2d, 0).astype(np.float32)
     w3d = w3d - w3d[:, list(_HIPS)].mean(1, keepdims=True)
     height = _box_height(x2d, c2d)
     # rest keypoints of the mean shape, hip-centred
@@ -367,7 +368,7 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
     hip0 = np.full((B, 3), np.nan)
     for i in range(B):
         if c2d[i].max() > 0:
-            known = np.where(np.isfinite(wl[rp[i], rt[i]]).all(-1)[:, None], w3d[i], np.nan)  # NaN: no world landmark
+            known = np.where(has_world[i, :, None], w3d[i], np.nan)  # NaN: no world landmark
             R0[i], hip0[i] = _initial_pose(x2d[i], c2d[i], known, c2d[i] > 0, rest_c, K, config.min_confidence)
     for p in people:
         sel = np.flatnonzero(rp == p)

@@ -169,21 +169,16 @@ def _strided_slice(x, begin, end, strides, node):
         _attr(node, "ellipsis_mask", 0)
     if ellipsis:
         raise InputError(f"{node['name']}: StridedSlice with an ellipsis is not supported")
-    index, squeeze = [], []
-    dim = 0
+    index = []
     for i in range(len(begin)):
         if new_axis >> i & 1:
             index.append(None)
-            continue
-        if shrink >> i & 1:
-            b = int(begin[i])
-            index.append(b)
-            dim += 1
-            continue
-        b = None if begin_mask >> i & 1 else int(begin[i])
-        e = None if end_mask >> i & 1 else int(end[i])
-        index.append(slice(b, e, int(strides[i])))
-        dim += 1
+        elif shrink >> i & 1:
+            index.append(int(begin[i]))
+        else:
+            b = None if begin_mask >> i & 1 else int(begin[i])
+            e = None if end_mask >> i & 1 else int(end[i])
+            index.append(slice(b, e, int(strides[i])))
     return np.asarray(x[tuple(index)])
 
 
@@ -228,7 +223,6 @@ def _reduce(fn, x, axes, node):
 
 def _run_op(node: dict, a: list, cache: dict):
     op = node["op"]
-    t = _DTYPES.get(_attr(node, "T"), None)
     if op in ("Identity", "StopGradient"):
         return a[0]
     if op == "Cast":
