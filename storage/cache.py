@@ -22,8 +22,9 @@ of passing as zeros. Verification hashes the stored files, so it never decompres
 Chunking: arrays whose first axis is time are chunked per frame (or a few frames), everything
 else in one chunk; Blosc zstd level 3 with bit shuffle (flow fields dominate the bytes; the flow
 task stores them as float16 rounded to 1/64 px, which compresses ~10x), except images (uint8
-with 3+ axes: the decoded frames), which use Blosc lz4 with bit shuffle: natural frames hardly
-compress, and lz4 writes and reads them 2-3x faster for 12% more bytes.
+with 3+ axes: the decoded frames), which use Blosc lz4 without shuffling: natural frames hardly
+compress, and lz4 writes and reads them 2-3x faster than zstd for 12% more bytes; bit shuffle
+would gain another 10% of bytes but costs 6x the decompression time (docs/performance.md).
 
 The root is a local directory. Object stores (fsspec URLs) would replace the rename by
 "write the marker last" and are left for the scale-out issue.
@@ -59,9 +60,10 @@ _MARKER = "anthrotap_complete"
 _OPEN_ATTEMPTS = 5  # look-ups of an entry that a forced replacement moves while it is opened
 _ASIDE = ".aside-"  # <stage>/.<key>.aside-<uuid>.zarr: an entry being replaced (non-Linux path)
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
-#: Images (uint8, 3+ axes): natural frames compress little (zstd-3 1.31x, lz4 1.17x) and every
-#: stage reads them, so the fast codec (write 10.5 -> 3.7 ms, read 1.5 -> 0.8 ms per 640x360 frame)
-_IMAGE_COMPRESSOR = BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
+#: Images (uint8, 3+ axes): natural frames compress little (zstd-3 1.31x, lz4 with bit shuffle
+#: 1.19x, lz4 alone 1.08x) and every stage reads them, so the fast codec without the shuffle
+#: (decompressing a 640x360 frame: 1.2 ms with bit shuffle, 0.19 ms without; docs/performance.md)
+_IMAGE_COMPRESSOR = BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")
 
 
 def _compressor(dtype, ndim: int) -> BloscCodec:

@@ -162,8 +162,9 @@ def test_streamed_entry_equals_the_array_and_reads_chunk_by_chunk(tmp_path):
 
 
 def test_images_are_stored_with_lz4_and_the_rest_with_zstd(tmp_path):
-    """Decoded frames (uint8 images, streamed or whole) use the fast codec; flows, masks of two
-    axes and tables keep zstd; every array reads back bit for bit."""
+    """Decoded frames (uint8 images, streamed or whole) use the fast codec without a shuffle (bit
+    shuffle costs 6x the decompression); flows, masks of two axes and tables keep zstd with bit
+    shuffle; every array reads back bit for bit."""
     cache = StageCache(tmp_path)
     rng = np.random.default_rng(1)
     frames = rng.integers(0, 255, (9, 64, 96, 3), dtype=np.uint8)
@@ -177,12 +178,15 @@ def test_images_are_stored_with_lz4_and_the_rest_with_zstd(tmp_path):
         out.write("table", table)
     entry = cache.open("decode", "c" * 64, verify=True, full=True)
 
-    def codec(name):
+    def codec(name, field="cname"):
         blosc = [c for c in entry.group[name].compressors if type(c).__name__ == "BloscCodec"]
-        return blosc[0].cname.value if hasattr(blosc[0].cname, "value") else str(blosc[0].cname)
+        value = getattr(blosc[0], field)
+        return value.value if hasattr(value, "value") else str(value)
 
     assert codec("frames") == "lz4" and codec("whole") == "lz4"
+    assert codec("frames", "shuffle") == "noshuffle" and codec("whole", "shuffle") == "noshuffle"
     assert codec("flow") == "zstd" and codec("table") == "zstd"
+    assert codec("flow", "shuffle") == "bitshuffle"
     for name, value in (("frames", frames), ("whole", frames), ("flow", flow), ("table", table)):
         np.testing.assert_array_equal(entry.array(name), value)
 
