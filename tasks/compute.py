@@ -159,23 +159,28 @@ def _sidecar(path) -> Path:
     return Path(str(path) + ".key")
 
 
-def _written_from(path, key: str) -> bool:
-    """True if ``path`` exists, its sidecar names ``key`` (the entries it was made from) and the
-    file's checksum is the one recorded when it was written."""
+def _written_from(path, key: str) -> str | None:
+    """The file's sha256 if ``path`` exists, its sidecar names ``key`` (the entries it was made
+    from) and the file's checksum is the one recorded when it was written; None otherwise."""
     path = Path(path)
     try:
         side = json.loads(_sidecar(path).read_text())
     except (OSError, ValueError):
-        return False
-    return path.is_file() and isinstance(side, dict) and side.get("from") == key and \
-        side.get("sha256") == file_digest(path)
+        return None
+    if not (path.is_file() and isinstance(side, dict) and side.get("from") == key):
+        return None
+    digest = file_digest(path)
+    return digest if side.get("sha256") == digest else None
 
 
-def _mark_written(path, key: str) -> None:
+def _mark_written(path, key: str) -> str:
+    """Record that ``path`` was made from ``key``; returns the file's sha256."""
     side = _sidecar(path)
+    digest = file_digest(path)
     tmp = side.with_name(f"{side.name}.part-{os.getpid()}-{uuid.uuid4().hex[:8]}")  # unique per writer
-    tmp.write_text(json.dumps({"from": key, "sha256": file_digest(path)}))
+    tmp.write_text(json.dumps({"from": key, "sha256": digest}))
     tmp.replace(side)
+    return digest
 
 
 def export(cache, refs, config, source, output_root):
@@ -191,9 +196,13 @@ def export(cache, refs, config, source, output_root):
     mesh_entry = open_input(cache, meshes)
     # the video and the mesh overlay depend on decode / mesh recovery only: a filter-only
     # re-run keeps them when their sidecar says they came from the same entries (and match it)
-    reuse_video = _written_from(out / video_rel, decoded.key)
+    # (each file is hashed once per export: the checksums of the kept files serve the entry too)
+    digests = {"video": _written_from(out / video_rel, decoded.key)}
+    reuse_video = digests["video"] is not None
     anyone = bool(mesh_entry.array("tracked").any())
-    redraw = anyone and not _written_from(mesh_video, meshes.key + decoded.key)
+    if anyone:
+        digests["mesh_overlay"] = _written_from(mesh_video, meshes.key + decoded.key)
+    redraw = anyone and digests["mesh_overlay"] is None
 
     def draw_meshes():
         m = _meshes(cache, meshes, config)
@@ -211,11 +220,12 @@ def export(cache, refs, config, source, output_root):
                                       labels=_trainable(frames.shape[0], config))
     if drawing is not None:
         drawing.result()  # its failure fails the video
-        _mark_written(mesh_video, meshes.key + decoded.key)
-    _mark_written(out / video_rel, decoded.key)
+        digests["mesh_overlay"] = _mark_written(mesh_video, meshes.key + decoded.key)
+    if not reuse_video:
+        digests["video"] = _mark_written(out / video_rel, decoded.key)
     if anyone:
         outputs["mesh_overlay"] = str(mesh_video)
-    files = {k: file_digest(outputs[k]) for k in OUTPUT_FILE_KEYS if k in outputs}
+    files = {k: digests.get(k) or file_digest(outputs[k]) for k in OUTPUT_FILE_KEYS if k in outputs}
     attrs = {"outputs": outputs, "name": name, "files": files}
     if is_url(output_root):
         stem = Path(video_rel).stem
