@@ -217,7 +217,10 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
     if skipped:
         log.warning("skipped %d files that are not Let's Dance frames, e.g. %s", len(skipped), skipped[:3])
     log.info("annotating %d videos", len(sources))
-    progress = create_progress_artifact(progress=0.0, description=f"videos done of {len(sources)}")
+    # a progress bar for datasets; one video's progress is its run's state (and the two requests
+    # that create and update it are a few per cent of a filter-only re-run)
+    progress = create_progress_artifact(progress=0.0, description=f"videos done of {len(sources)}") \
+        if len(sources) > 1 else None
     rows, failures = [], []
     start = time.perf_counter()
 
@@ -229,14 +232,16 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
             rows.append(outcome["summary"])
 
     if params.workers or params.dask_address:
-        outcomes = fan_out.with_options(task_runner=_dask_runner(params))(sources, params, str(progress))
+        outcomes = fan_out.with_options(task_runner=_dask_runner(params))(sources, params,
+                                                                          str(progress) if progress else None)
         for source, outcome in zip(sources, outcomes):
             collect(source, outcome)
     else:
         for i, source in enumerate(sources):
             per_video = _per_video_flow(params.concurrency)
             collect(source, _outcome(per_video(source, params, return_state=True)))
-            update_progress_artifact(progress, progress=100.0 * (i + 1) / max(len(sources), 1))
+            if progress is not None:
+                update_progress_artifact(progress, progress=100.0 * (i + 1) / len(sources))
     for row in rows:
         if not row["trainable"]:
             log.warning("video %s is not trainable: %s", row["name"], row["not_trainable_reason"])
@@ -268,8 +273,9 @@ def _outcome(state) -> dict:
 
 
 @flow(name="annotate-fan-out", flow_run_name="Dask workers")
-def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id: str) -> list[dict]:
-    """Videos as tasks on Dask worker processes (LocalCluster); progress updated as they finish."""
+def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id: str | None) -> list[dict]:
+    """Videos as tasks on Dask worker processes (LocalCluster); progress (the artifact
+    ``progress_id``, if any) updated as they finish."""
     from uuid import UUID
 
     futures = [annotate_video_task.submit(source, params) for source in sources]
@@ -277,7 +283,8 @@ def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id:
     for i, future in enumerate(futures):
         future.wait()
         outcomes.append(_outcome(future.state))
-        update_progress_artifact(UUID(progress_id), progress=100.0 * (i + 1) / max(len(sources), 1))
+        if progress_id is not None:
+            update_progress_artifact(UUID(progress_id), progress=100.0 * (i + 1) / len(sources))
     return outcomes
 
 

@@ -38,12 +38,32 @@ def _hits(summary):
     return summary["videos"][0]["cache_hit"]
 
 
+def _artifacts(flow_run_id) -> list:
+    """The artifacts of a flow run and of its subflow runs, oldest first."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (ArtifactFilter, ArtifactFilterFlowRunId, FlowRunFilter,
+                                                FlowRunFilterParentFlowRunId)
+    from prefect.client.schemas.sorting import ArtifactSort
+
+    with get_client(sync_client=True) as client:
+        subflows = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[flow_run_id])))
+        runs = [flow_run_id] + [r.id for r in subflows]
+        return client.read_artifacts(artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=runs)),
+                                     sort=ArtifactSort.CREATED_DESC)[::-1]
+
+
 def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
     from flows.annotate import annotate
 
     params = _params(clip, tmp_path)
-    cold = annotate(params)
+    state = annotate(params, return_state=True)
+    cold = state.result()
     assert cold["failed"] == [] and not any(_hits(cold).values())
+    # one video: the run's state is its progress (no progress artifact to create and update, two
+    # API requests of every re-run); the video's report, the table and the summary are there
+    kinds = sorted((a.type, a.key or "") for a in _artifacts(state.state_details.flow_run_id))
+    assert kinds == [("markdown", "annotate-summary"), ("markdown", "video-clip"), ("table", "annotate-videos")], kinds
     labels = load_training_npy(cold["videos"][0]["outputs"]["labels"])
     assert labels["tracks"].shape[0] == 100 and np.isfinite(labels["tracks"]).all()
     from test_outputs import assert_labels_match_entries
@@ -121,10 +141,20 @@ def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path)
     broken = tmp_path / "broken.mp4"
     broken.write_bytes(clip.read_bytes()[:2000])  # truncated mp4
     params = _params(clip, tmp_path).model_copy(update={"inputs": [str(broken), str(clip)]})
-    summary = annotate(params)
+    state = annotate(params, return_state=True)
+    summary = state.result()
     assert [v["name"] for v in summary["videos"]] == ["clip"]
     assert [f["name"] for f in summary["failed"]] == ["broken"]
     assert "broken.mp4" in summary["failed"][0]["error"]
+    # what the UI shows: progress over both videos, the good one's report, the table, the summary
+    # naming the failure
+    arts = {(a.type, a.key): a for a in _artifacts(state.state_details.flow_run_id)}
+    assert arts[("progress", None)].data == 100.0
+    report = arts[("markdown", "video-clip")].data
+    assert report.startswith("## clip") and "data:image/png;base64," in report and "labels: [clip.npy]" in report
+    table = arts[("table", "annotate-videos")].data
+    assert "clip" in str(table) and "broken" not in str(table)
+    assert "**failed** `broken`" in arts[("markdown", "annotate-summary")].data
 
 
 def test_killed_run_resumes_from_the_cache(server, clip, tmp_path):
