@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["video_row", "video_report", "dataset_summary", "write_dataset_summary", "overlay_still_png",
+__all__ = ["video_row", "video_report", "dataset_summary", "write_dataset_summary", "overlay_still_jpeg",
            "summary_figure_png", "PAPER_DATASETS"]
 
 #: Trajectory complexity / diversity of datasets in the paper (Table 1), for the summary plot.
@@ -28,8 +28,10 @@ def video_row(s: dict) -> dict:
     return row
 
 
-def overlay_still_png(video_path, width: int = 480) -> bytes | None:
-    """PNG bytes of the middle frame of an overlay video (None if unreadable)."""
+def overlay_still_jpeg(video_path, width: int = 480, quality: int = 90) -> bytes | None:
+    """JPEG bytes of the middle frame of an overlay video (None if unreadable). A video frame
+    as JPEG is ~45 kB where PNG took ~240 kB (480x270, Sports2D), and the UI's artifact request
+    carries it on every run."""
     cap = cv2.VideoCapture(str(video_path))
     try:
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -41,8 +43,8 @@ def overlay_still_png(video_path, width: int = 480) -> bytes | None:
         return None
     scale = width / frame.shape[1]
     frame = cv2.resize(frame, (width, max(1, round(frame.shape[0] * scale))), interpolation=cv2.INTER_AREA)
-    ok, png = cv2.imencode(".png", frame)
-    return png.tobytes() if ok else None
+    ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return jpeg.tobytes() if ok else None
 
 
 def video_report(s: dict) -> None:
@@ -57,9 +59,9 @@ def video_report(s: dict) -> None:
     if not s["trainable"]:
         lines += [f"**Not trainable**: {s['not_trainable_reason']} (no `labels/` file written)", ""]
     still = outputs.get("mesh_overlay") or outputs.get("overlay")
-    png = overlay_still_png(still) if still else None
-    if png:
-        lines += [f"![overlay still](data:image/png;base64,{base64.b64encode(png).decode()})", ""]
+    jpeg = overlay_still_jpeg(still) if still else None
+    if jpeg:
+        lines += [f"![overlay still](data:image/jpeg;base64,{base64.b64encode(jpeg).decode()})", ""]
     for key in ("labels", "video", "overlay", "mesh_overlay", "tapvid"):
         if key in outputs:
             lines.append(f"- {key}: [{Path(outputs[key]).name}](file://{Path(outputs[key]).resolve()})")

@@ -151,7 +151,7 @@ def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path)
     arts = {(a.type, a.key): a for a in _artifacts(state.state_details.flow_run_id)}
     assert arts[("progress", None)].data == 100.0
     report = arts[("markdown", "video-clip")].data
-    assert report.startswith("## clip") and "data:image/png;base64," in report and "labels: [clip.npy]" in report
+    assert report.startswith("## clip") and "data:image/jpeg;base64,/9j/" in report and "labels: [clip.npy]" in report
     table = arts[("table", "annotate-videos")].data
     assert "clip" in str(table) and "broken" not in str(table)
     assert "**failed** `broken`" in arts[("markdown", "annotate-summary")].data
