@@ -1,6 +1,7 @@
-"""Flow ``annotate``: annotate many videos, one subflow each; one failing video is reported and
-the others complete. Stage results come from / go to the Zarr cache, so a re-run resumes and a
-change of filter settings recomputes only filtering and what follows.
+"""Flow ``annotate``: annotate many videos, one subflow each (a run of one video has its stage
+tasks directly under it); one failing video is reported and the others complete. Stage results
+come from / go to the Zarr cache, so a re-run resumes and a change of filter settings recomputes
+only filtering and what follows.
 
 No ``from __future__ import annotations`` here: Prefect reads the pydantic parameter types.
 """
@@ -46,8 +47,9 @@ class AnnotateParameters(BaseModel):
     force: list[str] = Field(default_factory=list, description=f"stages to recompute even if cached, and the stages "
                                                                 f"after them: {STAGES}")
     max_videos: int | None = Field(None, ge=1, description="only the first videos (sorted by name)")
-    workers: int = Field(0, ge=0, le=64, description="0: videos one after another (a subflow each); n: videos fanned "
-                                                     "out over n Dask worker processes on this machine")
+    workers: int = Field(0, ge=0, le=64, description="0: videos one after another (a subflow each, when there "
+                                                     "are several); n: videos fanned out over n Dask worker "
+                                                     "processes on this machine")
     dask_address: str | None = Field(None, description="address of a running Dask scheduler (tcp://host:8786): videos "
                                      "fan out to its workers instead (use an object-store cache_root/output_root "
                                      "that every worker reaches, e.g. s3://bucket/prefix)")
@@ -238,6 +240,9 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
             collect(source, outcome)
     else:
         for i, source in enumerate(sources):
+            if len(sources) == 1:  # its stage tasks in this run: a subflow would add ~8 API requests
+                collect(source, _in_this_run(source, params))
+                continue
             per_video = _per_video_flow(params.concurrency)
             collect(source, _outcome(per_video(source, params, return_state=True)))
             if progress is not None:
@@ -262,6 +267,15 @@ def _dask_runner(params: AnnotateParameters):
         return DaskTaskRunner(address=params.dask_address)
     return DaskTaskRunner(cluster_kwargs={"n_workers": params.workers, "threads_per_worker": 1, "processes": True,
                                           "dashboard_address": None, "host": "127.0.0.1"})
+
+
+def _in_this_run(source: VideoSource, params: AnnotateParameters) -> dict:
+    """One video's stages as tasks of the running flow -> {"summary": ...} or {"error": ...}
+    (as :func:`_outcome` gives for a subflow: a failing stage fails the video, not the run)."""
+    try:
+        return {"summary": _pipeline(source, params, inline=False)}
+    except Exception as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def _outcome(state) -> dict:

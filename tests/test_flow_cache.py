@@ -64,6 +64,7 @@ def test_cold_then_cached_then_filter_only(server, clip, tmp_path):
     # API requests of every re-run); the video's report, the table and the summary are there
     kinds = sorted((a.type, a.key or "") for a in _artifacts(state.state_details.flow_run_id))
     assert kinds == [("markdown", "annotate-summary"), ("markdown", "video-clip"), ("table", "annotate-videos")], kinds
+    assert _subflows(state.state_details.flow_run_id) == []  # the stage tasks are the run's own
     labels = load_training_npy(cold["videos"][0]["outputs"]["labels"])
     assert labels["tracks"].shape[0] == 100 and np.isfinite(labels["tracks"]).all()
     from test_outputs import assert_labels_match_entries
@@ -155,6 +156,41 @@ def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path)
     table = arts[("table", "annotate-videos")].data
     assert "clip" in str(table) and "broken" not in str(table)
     assert "**failed** `broken`" in arts[("markdown", "annotate-summary")].data
+
+
+def _subflows(flow_run_id) -> list:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+
+    with get_client(sync_client=True) as client:
+        return client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[flow_run_id])))
+
+
+def test_a_single_video_runs_its_stages_in_the_run_itself(server, clip, tmp_path):
+    """One input: no per-video subflow (its stage tasks belong to the run); a failing stage still
+    fails only the video, which the summary names with its file, and the run completes."""
+    from flows.annotate import annotate
+
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(clip.read_bytes()[:2000])  # truncated mp4: decode fails
+    state = annotate(_params(broken, tmp_path), return_state=True)
+    assert state.is_completed()
+    summary = state.result()
+    assert summary["videos"] == [] and [f["name"] for f in summary["failed"]] == ["broken"]
+    assert "broken.mp4" in summary["failed"][0]["error"]
+    assert _subflows(state.state_details.flow_run_id) == []
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    for _ in range(40):  # the server records task runs from the engine's events
+        with get_client(sync_client=True) as client:
+            runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(
+                any_=[state.state_details.flow_run_id])))
+        if runs and all(r.state is not None and r.state.is_final() for r in runs):
+            break
+        time.sleep(0.5)
+    assert [(r.name.split("-")[0], r.state.type.value) for r in runs] == [("decode", "FAILED")], runs
 
 
 def test_killed_run_resumes_from_the_cache(server, clip, tmp_path):
