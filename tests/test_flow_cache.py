@@ -38,17 +38,23 @@ def _hits(summary):
     return summary["videos"][0]["cache_hit"]
 
 
+def _subflows(flow_run_id) -> list:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+
+    with get_client(sync_client=True) as client:
+        return client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[flow_run_id])))
+
+
 def _artifacts(flow_run_id) -> list:
     """The artifacts of a flow run and of its subflow runs, oldest first."""
     from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import (ArtifactFilter, ArtifactFilterFlowRunId, FlowRunFilter,
-                                                FlowRunFilterParentFlowRunId)
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
     from prefect.client.schemas.sorting import ArtifactSort
 
+    runs = [flow_run_id] + [r.id for r in _subflows(flow_run_id)]
     with get_client(sync_client=True) as client:
-        subflows = client.read_flow_runs(flow_run_filter=FlowRunFilter(
-            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[flow_run_id])))
-        runs = [flow_run_id] + [r.id for r in subflows]
         return client.read_artifacts(artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=runs)),
                                      sort=ArtifactSort.CREATED_DESC)[::-1]
 
@@ -156,15 +162,6 @@ def test_batch_with_a_corrupt_video_completes_the_others(server, clip, tmp_path)
     table = arts[("table", "annotate-videos")].data
     assert "clip" in str(table) and "broken" not in str(table)
     assert "**failed** `broken`" in arts[("markdown", "annotate-summary")].data
-
-
-def _subflows(flow_run_id) -> list:
-    from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
-
-    with get_client(sync_client=True) as client:
-        return client.read_flow_runs(flow_run_filter=FlowRunFilter(
-            parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[flow_run_id])))
 
 
 def test_a_single_video_runs_its_stages_in_the_run_itself(server, clip, tmp_path):
