@@ -238,15 +238,13 @@ def _run(sources: list[VideoSource], skipped: list[str], params: AnnotateParamet
                                                                           str(progress) if progress else None)
         for source, outcome in zip(sources, outcomes):
             collect(source, outcome)
+    elif len(sources) == 1:  # its stage tasks in this run: a subflow would add ~8 API requests
+        collect(sources[0], _outcome(lambda: _pipeline(sources[0], params, inline=False)))
     else:
+        per_video = _per_video_flow(params.concurrency)
         for i, source in enumerate(sources):
-            if len(sources) == 1:  # its stage tasks in this run: a subflow would add ~8 API requests
-                collect(source, _in_this_run(source, params))
-                continue
-            per_video = _per_video_flow(params.concurrency)
-            collect(source, _outcome(per_video(source, params, return_state=True)))
-            if progress is not None:
-                update_progress_artifact(progress, progress=100.0 * (i + 1) / len(sources))
+            collect(source, _outcome(per_video(source, params, return_state=True).result))
+            update_progress_artifact(progress, progress=100.0 * (i + 1) / len(sources))
     for row in rows:
         if not row["trainable"]:
             log.warning("video %s is not trainable: %s", row["name"], row["not_trainable_reason"])
@@ -269,19 +267,12 @@ def _dask_runner(params: AnnotateParameters):
                                           "dashboard_address": None, "host": "127.0.0.1"})
 
 
-def _in_this_run(source: VideoSource, params: AnnotateParameters) -> dict:
-    """One video's stages as tasks of the running flow -> {"summary": ...} or {"error": ...}
-    (as :func:`_outcome` gives for a subflow: a failing stage fails the video, not the run)."""
+def _outcome(summary) -> dict:
+    """One video's ``summary()`` (a finished run's ``state.result``, or its stages run in this
+    flow) -> {"summary": ...}, or {"error": "Type: message"} if it raises: the video fails, not
+    the run."""
     try:
-        return {"summary": _pipeline(source, params, inline=False)}
-    except Exception as exc:
-        return {"error": f"{type(exc).__name__}: {exc}"}
-
-
-def _outcome(state) -> dict:
-    """A finished run's state -> {"summary": ...} or {"error": "Type: message"}."""
-    try:
-        return {"summary": state.result()}
+        return {"summary": summary()}
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
@@ -296,7 +287,7 @@ def fan_out(sources: list[VideoSource], params: AnnotateParameters, progress_id:
     outcomes = []
     for i, future in enumerate(futures):
         future.wait()
-        outcomes.append(_outcome(future.state))
+        outcomes.append(_outcome(future.state.result))
         if progress_id is not None:
             update_progress_artifact(UUID(progress_id), progress=100.0 * (i + 1) / len(sources))
     return outcomes
