@@ -1,7 +1,8 @@
 """Cache benchmark: wall time of a cold run, a fully cached run and a filter-only re-run of the
 annotate flow (real Prefect server, Zarr cache on disk), as ratios measured in one run; bytes per
-video frame per stage; and what storing flow quantised (float16, 1/64 px) changes in the
-filter's decisions.
+video frame per stage; what storing flow quantised (float16, 1/64 px) changes in the
+filter's decisions; and the frames' codec (Blosc lz4 alone, as stored) beside lz4 with bit
+shuffle (the codec before 2026-12-21) on the same frames.
 
 Target: the filter-only re-run (a new filter setting, into the same output folder) costs at most
 3% of the cold run. The replies of 503 that Prefect's server sends during the cached and
@@ -51,6 +52,26 @@ def stored_flow_agreement(frames) -> dict:
             "erroneous_flags_same": float((a.erroneous == b.erroneous).mean()),
             "tracks_kept_same": float((a.keep == b.keep).mean()),
             "max_abs_flow_error_px": float(max(np.abs(fwd - qf).max(), np.abs(bwd - qb).max()))}
+
+
+def frame_codecs(frames, chunk: int = 6) -> dict:
+    """Compression ratio and seconds to compress / decompress the frames in ``chunk``-frame
+    chunks (the cache's chunking of decoded frames): Blosc lz4 alone and with bit shuffle."""
+    from numcodecs import Blosc
+
+    chunks = [np.ascontiguousarray(frames[s:s + chunk]) for s in range(0, len(frames), chunk)]
+    out = {}
+    for name, shuffle in (("lz4", Blosc.NOSHUFFLE), ("lz4_bitshuffle", Blosc.BITSHUFFLE)):
+        codec = Blosc("lz4", 5, shuffle)
+        t0 = time.perf_counter()
+        packed = [codec.encode(c) for c in chunks]
+        t1 = time.perf_counter()
+        for b in packed:
+            codec.decode(b)
+        t2 = time.perf_counter()
+        out[name] = {"ratio": round(frames.nbytes / sum(len(b) for b in packed), 3),
+                     "compress_s": round(t1 - t0, 3), "decompress_s": round(t2 - t1, 3)}
+    return out
 
 
 def main():
@@ -132,8 +153,9 @@ def main():
             "rerun_requests": replies["requests"],
             "bytes_per_frame_per_stage": {s: round(float(np.median(b)) / T) for s, b in sorted(per_stage.items())},
         }
-        frames, _ = read_frames(video, DecodeConfig(max_side=640, max_frames=min(args.frames, 40)))
-        figures["stored_flow"] = stored_flow_agreement(frames)
+        frames, _ = read_frames(video, DecodeConfig(max_side=640, max_frames=args.frames))
+        figures["frame_codecs"] = frame_codecs(frames)
+        figures["stored_flow"] = stored_flow_agreement(frames[:40])
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(figures, indent=1))

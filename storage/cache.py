@@ -24,7 +24,7 @@ else in one chunk; Blosc zstd level 3 with bit shuffle (flow fields dominate the
 task stores them as float16 rounded to 1/64 px, which compresses ~10x), except images (uint8
 with 3+ axes: the decoded frames), which use Blosc lz4 without shuffling: natural frames hardly
 compress, and lz4 writes and reads them 2-3x faster than zstd for 12% more bytes; bit shuffle
-would gain another 10% of bytes but costs 6x the decompression time (docs/performance.md).
+would gain another 10% of bytes but costs 3-6x the decompression time (docs/performance.md).
 
 The root is a local directory. Object stores (fsspec URLs) would replace the rename by
 "write the marker last" and are left for the scale-out issue.
@@ -62,7 +62,8 @@ _ASIDE = ".aside-"  # <stage>/.<key>.aside-<uuid>.zarr: an entry being replaced 
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # measured: docs/orchestration.md
 #: Images (uint8, 3+ axes): natural frames compress little (zstd-3 1.31x, lz4 with bit shuffle
 #: 1.19x, lz4 alone 1.08x) and every stage reads them, so the fast codec without the shuffle
-#: (decompressing a 640x360 frame: 1.2 ms with bit shuffle, 0.19 ms without; docs/performance.md)
+#: (decompressing 230 640x360 frames: 0.09-0.28 s with bit shuffle, 0.02-0.04 s without;
+#: ``bench/cache.py``'s frame_codecs, docs/performance.md)
 _IMAGE_COMPRESSOR = BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")
 
 

@@ -163,7 +163,7 @@ def test_streamed_entry_equals_the_array_and_reads_chunk_by_chunk(tmp_path):
 
 def test_images_are_stored_with_lz4_and_the_rest_with_zstd(tmp_path):
     """Decoded frames (uint8 images, streamed or whole) use the fast codec without a shuffle (bit
-    shuffle costs 6x the decompression); flows, masks of two axes and tables keep zstd with bit
+    shuffle costs 3-6x the decompression); flows, masks of two axes and tables keep zstd with bit
     shuffle; every array reads back bit for bit."""
     cache = StageCache(tmp_path)
     rng = np.random.default_rng(1)
