@@ -349,3 +349,42 @@ def test_the_litert_runtime_does_not_import_mediapipe(sample_video):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     found, mediapipe, matplotlib = out.stdout.split()[-3:]
     assert int(found) >= 1 and (mediapipe, matplotlib) == ("False", "False"), out.stdout + out.stderr
+
+
+def test_a_person_in_a_flip_is_followed_to_where_they_land(sample_video):
+    """Frames 155-199 of the real clip: the man on the box does a flip off it (upside down in
+    frames ~172-182) and lands. The person detector loses him in the air and finds him again on
+    landing, a new track. Following the track's end with the landmark model alone (turned ROIs,
+    then its own next-frame ROI) finds him in the air and joins the two tracks; without it
+    (follow_turns=0) he stays two tracks. The frames found in the air lie on his path: between
+    where he was last seen on the box and where he lands."""
+    from anthrotap.mesh.recall import RecallConfig, recover_missed
+    from anthrotap.mesh.track import track_people
+
+    frames, fps = read_frames(sample_video, DecodeConfig(max_side=640, max_frames=200))
+    frames = frames[155:200]
+    config = DetectionConfig()
+    tracks = track_people(detect_people(frames, fps, config))
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
+    centre_x = np.nanmedian((boxes[..., 0] + boxes[..., 2]) / 2, axis=1)
+    his = [p for p in range(tracks.n_people) if 250 < centre_x[p] < 450]  # the woman walks at x < 160
+    assert len(his) == 2, "the detector alone splits him (the reason for following)"
+    before, after = sorted(his, key=lambda p: np.flatnonzero(tracks.observed[p])[0])
+    last, first = np.flatnonzero(tracks.observed[before])[-1], np.flatnonzero(tracks.observed[after])[0]
+    assert first - last > 3
+
+    split, split_stats = recover_missed(frames, tracks, config, RecallConfig(follow_turns=0))
+    joined, stats = recover_missed(frames, tracks, config)
+    assert split_stats["merged"] == 0 and split.n_people == tracks.n_people
+    assert stats["merged"] == 1 and stats["followed"] >= 3 and joined.n_people == tracks.n_people - 1
+    on_him = lambda p, t, q: box_iou(keypoint_boxes(joined.keypoints[p, t], joined.confidence[p, t]), boxes[q, t]) > 0.5
+    man = [p for p in range(joined.n_people) if joined.observed[p, last] and joined.observed[p, first]
+           and on_him(p, last, before) and on_him(p, first, after)]
+    assert len(man) == 1
+    air = np.arange(last + 1, first)
+    assert joined.observed[man[0], air].all()
+    path = np.array([min(boxes[before, last, 0], boxes[after, first, 0]) - 30, min(boxes[before, last, 1], boxes[after, first, 1]) - 30,
+                     max(boxes[before, last, 2], boxes[after, first, 2]) + 30, max(boxes[before, last, 3], boxes[after, first, 3]) + 30])
+    found = keypoint_boxes(joined.keypoints[man[0], air], joined.confidence[man[0], air])
+    mid = (found[:, :2] + found[:, 2:]) / 2
+    assert ((mid >= path[:2]) & (mid <= path[2:])).all()

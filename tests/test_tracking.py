@@ -1,6 +1,7 @@
 """Identity tracking on hand-made detections: crossing people, gaps, short tracks, duplicates."""
 
 import numpy as np
+import pytest
 
 from anthrotap.mesh.boxes import box_iou, keypoint_boxes
 from anthrotap.mesh.detect import Detections
@@ -169,3 +170,69 @@ def test_tracks_too_small_to_be_people_are_dropped():
     kept = drop_short_tracks(tracks, 10, min_height_px=16)
     assert kept.n_people == 1 and np.array_equal(kept.keypoints[0], person)
     assert drop_short_tracks(tracks, 10).n_people == 2
+
+
+def test_the_body_roi_turns_with_the_body():
+    """The ROI a track end is followed from points the hips-to-shoulders direction up (mediapipe's
+    rotation: 0 upright, pi upside down, pi/2 lying head to the left ... as Roi.from_points), is
+    centred on the hips and grows with the farthest sure landmark; unsure hips give none."""
+    from anthrotap.mesh.recall import _body_roi
+
+    xy = np.full((33, 2), 200.0, np.float32)
+    xy[[23, 24]] = [[190, 200], [210, 200]]  # hips
+    xy[[11, 12]] = [[185, 150], [215, 150]]  # shoulders 50 px above
+    xy[0] = [200, 130]  # nose, 70 px above the hips: the farthest
+    conf = np.ones(33, np.float32)
+    upright = _body_roi(xy, conf)
+    assert (upright.cx, upright.cy) == (200.0, 200.0)
+    assert abs(upright.rotation) < 1e-9 and upright.size == pytest.approx(2 * 70 * 1.25)
+    flipped = _body_roi(2 * np.array([200.0, 200.0]) - xy, conf)  # the same body turned half a turn
+    assert abs(abs(flipped.rotation) - np.pi) < 1e-9 and flipped.size == pytest.approx(upright.size)
+    conf[23] = 0.1
+    assert _body_roi(xy, conf) is None
+
+
+def test_a_followed_end_joins_the_track_that_begins_where_it_leads():
+    """_met finds the one track that begins (or, backwards, ends) in a frame over a box, and
+    _merge moves its observations into the followed track; a track already observed before that
+    frame is someone else, and two tracks there are no answer."""
+    from anthrotap.mesh.recall import _merge, _met
+    from anthrotap.mesh.track import PersonTracks
+
+    T = 12
+    kp = np.full((3, T, 33, 2), np.nan, np.float32)
+    conf = np.zeros((3, T, 33), np.float32)
+    observed = np.zeros((3, T), bool)
+    for p, frames, centre in ((0, range(0, 5), (100, 100)), (1, range(6, 12), (140, 100)), (2, range(0, 12), (400, 100))):
+        for t in frames:
+            kp[p, t], conf[p, t], observed[p, t] = _person(centre, seed=t), 1.0, True
+    tracks = PersonTracks(kp, conf, np.zeros((3, T, 33, 3), np.float32), observed, np.zeros_like(observed))
+    followed_box = keypoint_boxes(_person((140, 100), seed=6), np.ones(33))
+    assert _met(tracks, 0, 6, 1, followed_box, 0.3) == 1
+    assert _met(tracks, 0, 7, 1, followed_box, 0.3) is None  # track 1 began before frame 7
+    assert _met(tracks, 1, 6, -1, followed_box, 0.3) is None  # track 1 itself is the only one there
+    assert _met(tracks, 0, 6, 1, keypoint_boxes(_person((400, 100), seed=6), np.ones(33)), 0.3) is None  # track 2: seen before
+    _merge(tracks, 0, 1)
+    assert tracks.observed[0].tolist() == [True] * 5 + [False] + [True] * 6 and not tracks.observed[1].any()
+    np.testing.assert_array_equal(tracks.keypoints[0, 8], _person((140, 100), seed=8))
+
+
+def test_an_end_beside_someone_is_not_followed():
+    """_near_someone: another track's box touching the end's box in that frame or the next (or
+    the one before) keeps the end from being followed; one observed further away does not."""
+    from anthrotap.mesh.recall import _near_someone
+    from anthrotap.mesh.track import PersonTracks
+
+    T = 6
+    kp = np.full((2, T, 33, 2), np.nan, np.float32)
+    conf = np.zeros((2, T, 33), np.float32)
+    observed = np.zeros((2, T), bool)
+    for t in range(T):
+        kp[0, t], conf[0, t], observed[0, t] = _person((100, 100), seed=t), 1.0, True
+    kp[1, 4], conf[1, 4], observed[1, 4] = _person((130, 100), seed=9), 1.0, True  # beside track 0, frame 4 only
+    tracks = PersonTracks(kp, conf, np.zeros((2, T, 33, 3), np.float32), observed, np.zeros_like(observed))
+    box = keypoint_boxes(kp[0, 3], conf[0, 3])
+    assert _near_someone(tracks, 0, 3, box) and _near_someone(tracks, 0, 5, box)
+    assert not _near_someone(tracks, 0, 1, box)
+    kp[1, 4] = _person((400, 100), seed=9)  # far away
+    assert not _near_someone(tracks, 0, 3, box)

@@ -1007,3 +1007,39 @@ class CropDetector:
         people = _people(result, np.array([size, size], np.float64), np.array([left, top], np.float64))
         _add_masks(self.masks, t, result, people, (self.config.crop_side / size, float(left), float(top)))
         return people[0] if people else None
+
+    @property
+    def can_follow(self) -> bool:
+        """:meth:`follow` needs the landmark model on a given ROI: the LiteRT runtime's."""
+        return self.config.runtime == "litert"
+
+    def follow(self, t: int, rois, min_presence: float, accept=None, first: int = 0, sure: float = 0.9):
+        """The landmark model alone (no person detector) on ROIs of frame t, mediapipe's way of
+        following a person from frame to frame: a ROI turned the way the person's body points
+        (:class:`~anthrotap.mesh.blazepose.Roi`) finds people upside down or on their side, whom
+        the person detector misses. The ``first`` ROIs are tried in turn (the first to find
+        someone wins); if none does, the others are run in turn until one finds someone with a
+        pose flag of at least ``sure``, else the one with the highest pose flag wins. Someone is found where the pose flag reaches ``min_presence`` and ``accept(person,
+        pose)``, if given, takes the person (LiteRT runtime only: see :attr:`can_follow`).
+
+        Returns None or ((xy (33, 2) px, confidence (33,), world (33, 3)), pose): the person in
+        frame pixels, and the :class:`~anthrotap.mesh.blazepose.Pose` (its ``next_roi`` is where
+        to look in the next frame; its ``roi`` the ROI that found it); with a mask pool, the
+        masks of the people found go into the pool.
+        """
+        keep_mask = self.masks is not None
+        best = None
+        for i, roi in enumerate(rois):
+            self.crops_run += 1
+            pose = self._landmarker.landmarks(self.frames[t], roi, keep_mask)
+            if pose is None or pose.presence < min_presence or (best is not None and pose.presence <= best[1].presence):
+                continue
+            person, A = _in_frame(pose, 1.0, 0.0, 0.0, keep_mask)
+            if accept is not None and not accept(person, pose):
+                continue
+            if A is not None:
+                self.masks.add_entry(t, self.masks.entry_affine(person, pose.mask, A))
+            if i < first or pose.presence >= sure:
+                return person, pose
+            best = (person, pose)
+        return best

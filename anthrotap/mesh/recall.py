@@ -8,7 +8,15 @@ when its box overlaps the expected one (IoU >= ``min_iou``). A gap is walked inw
 of its ends, each side stopping after ``gap_misses`` crops in a row found nobody (a person hidden
 for the whole gap costs a few crops, not one per frame; the frames left are bridged as before).
 Track ends are extended frame by frame until a crop finds nobody or ``max_extend`` frames are
-added.
+added. Where the crop finds nobody, the end is followed the way mediapipe follows a person
+(``follow_turns``, LiteRT runtime): the landmark model alone on ROIs round the last
+observation (from its landmarks, and squares round its box) turned a quarter at a time (a
+person upside down in a flip, on their side on the floor: the person detector misses them),
+then frame by frame on the ROI its own auxiliary landmarks give; where the person followed lands
+on a track that begins there, the two are joined. Not followed: ends whose box touches another
+track's (a ROI there may slide onto the other person) or the frame's left or right edge (a
+person leaving); a run of fewer than ``follow_min_run`` followed frames that leads into no
+other track is not kept.
 """
 
 from concurrent.futures import ThreadPoolExecutor
@@ -17,7 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .._process import worker_threads
-from .boxes import box_iou, keypoint_boxes
+from .boxes import box_iou, box_overlap, keypoint_boxes
 from .detect import CropDetector, DetectionConfig, MaskPool
 from .track import PersonTracks, bridged_frames, predicted_boxes
 
@@ -35,6 +43,23 @@ class RecallConfig(BaseModel):
     max_gap: int = Field(15, ge=0, description="gaps up to this long are bridged after recovery (as tracking)")
     gap_misses: int = Field(2, ge=0, description="stop walking into a gap from one side after this many crops in "
                             "a row found nobody (0: try every gap frame)")
+    follow_turns: int = Field(4, ge=0, le=16, description=(
+        "where a track end's crop finds nobody, try the landmark model alone on square ROIs round the "
+        "last box turned by 1/n of a turn each (n ROIs per size; 0: off), then on the ROI its landmarks give for "
+        "the next frame: follows people through flips and floor moves, whom the person detector misses "
+        "(LiteRT runtime only; docs/mesh_recovery.md, '2026-12-22')"))
+    follow_scales: tuple[float, ...] = Field((1.6, 2.0), min_length=1, description=(
+        "also try square ROIs round the last box, these times the track's median box side over its 10 observed "
+        "frames nearest the end (the landmark model finds a person only in a ROI within ~20% of their size)"))
+    follow_min_presence: float = Field(0.5, ge=0, le=1, description="a followed ROI holds someone when the "
+                                       "landmark model's pose flag reaches this")
+    follow_min_size: float = Field(0.3, ge=0, description="a followed person's keypoint box must be at least "
+                                   "this share of the track's median box side (in a tucked flip ~0.5)")
+    follow_min_run: int = Field(3, ge=1, description="frames followed past an end are kept only if there are at "
+                                "least this many, or they lead into another track (a frame or two past an end, "
+                                "e.g. someone going behind an occluder, found the wrong person on the renders)")
+    follow_min_frames: int = Field(5, ge=1, description="tracks observed in fewer frames are not followed "
+                                   "(specks)")
 
 
 def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: float) -> bool:
@@ -89,6 +114,140 @@ def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray,
     return out
 
 
+def _body_roi(xy, confidence, min_confidence: float = 0.3):
+    """mediapipe's ROI round a person from their 33 landmarks (xy (33, 2) px, confidence (33,)):
+    centred on the hip centre, turned so that the hips-to-shoulders direction points up, its side
+    2.5 times the farthest sure landmark's distance from the hip centre (the landmark model's own
+    next-frame ROI comes from two auxiliary landmarks this follows). None without sure hips and
+    shoulders."""
+    from .blazepose import Roi
+
+    ok = (np.asarray(confidence) >= min_confidence) & np.isfinite(xy).all(-1)
+    if not ok[[11, 12, 23, 24]].all():
+        return None
+    hip, shoulder = xy[[23, 24]].mean(0), xy[[11, 12]].mean(0)
+    up = shoulder - hip
+    radius = np.linalg.norm(xy[ok] - hip, axis=-1).max()
+    if not np.linalg.norm(up) > 0 or not radius > 0:
+        return None
+    return Roi.from_points(hip, hip + up / np.linalg.norm(up) * radius)
+
+
+def _median_side(tracks: PersonTracks, p: int, step: int) -> float:
+    """Median over track p's 10 observed frames nearest its end (``step`` 1) or start (-1) of
+    the longer side of its keypoint box (NaN if none)."""
+    obs = np.flatnonzero(tracks.observed[p])
+    near = obs[-10:] if step == 1 else obs[:10]
+    b = keypoint_boxes(tracks.keypoints[p, near], tracks.confidence[p, near])
+    with np.errstate(all="ignore"):
+        return float(np.nanmedian(np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]))) if len(near) else float("nan")
+
+
+def _turned(roi, turns: int) -> list:
+    """``roi`` turned by 1/``turns`` of a turn each (as it is first)."""
+    from .blazepose import Roi
+
+    return [Roi(roi.cx, roi.cy, roi.size, roi.rotation + 2 * np.pi * k / turns) for k in range(turns)]
+
+
+def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int, side: float, pose,
+            config: RecallConfig):
+    """Look for track p in frame t with the landmark model alone: on ``pose``'s next ROI (the
+    previous frame's followed pose, if any); else on the ROI the track's landmarks in the frame
+    before (``step`` 1; after: -1) give (:func:`_body_roi`) and on squares of ``follow_scales``
+    times ``side`` (the track's median box side) round its box there, each turned by 1 /
+    ``follow_turns`` of a turn at a time: the first with a pose flag of 0.9, else the surest. A
+    person found counts when their box's centre lies within the ROI that found it and their box's
+    longer side is at least ``follow_min_size`` times ``side``; they are accepted (written into
+    the track) when no other track is observed there (box IoU < ``min_iou``).
+
+    Returns (pose, None) for an accepted pose; (None, q) where the person found is where track q
+    begins (``step`` 1; ends, -1: :func:`_met`), i.e. track q is this person; (None, None) if
+    nobody was found."""
+    from .blazepose import Roi
+
+    rois = [pose.next_roi] if pose is not None else []
+    edge = t - step
+    body = _body_roi(tracks.keypoints[p, edge], tracks.confidence[p, edge])
+    if body is not None:
+        rois += _turned(body, config.follow_turns)
+    box = keypoint_boxes(tracks.keypoints[p, edge], tracks.confidence[p, edge])
+    if np.isfinite(box).all() and np.isfinite(side):
+        centre = (box[:2] + box[2:]) / 2
+        for scale in config.follow_scales:
+            rois += _turned(Roi(float(centre[0]), float(centre[1]), float(scale * side), 0.0), config.follow_turns)
+
+    starts = []  # tracks begun where the person followed is: the same person
+
+    def inside(found, pose) -> bool:
+        found_box = keypoint_boxes(found[0], found[1])
+        if not np.isfinite(found_box).all():
+            return False
+        centre = np.array([(found_box[0] + found_box[2]) / 2, (found_box[1] + found_box[3]) / 2])
+        if np.abs(centre - [pose.roi.cx, pose.roi.cy]).max() > pose.roi.size / 2:
+            return False
+        if not max(found_box[2] - found_box[0], found_box[3] - found_box[1]) >= config.follow_min_size * side:
+            return False  # landmarks heaped on a few pixels (a person leaving at the frame's edge)
+        if _taken(tracks, p, t, found_box, config.min_iou):
+            q = _met(tracks, p, t, step, found_box, config.min_iou)
+            if q is not None:
+                starts.append(q)  # the frame is that track's
+            return False
+        return True
+
+    got = crops.follow(t, rois, config.follow_min_presence, inside, first=int(pose is not None))
+    if starts:
+        return None, starts[0]
+    if got is None:
+        return None, None
+    found, pose = got
+    xy, conf, world = found
+    tracks.keypoints[p, t], tracks.confidence[p, t], tracks.world[p, t] = xy, conf, world
+    tracks.observed[p, t] = True
+    return pose, None
+
+
+def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
+    """True where another track observed in frame t, t - 1 or t + 1 has a box touching ``box``
+    (track p's in frame t): a person lost beside someone else is not followed (a ROI there may
+    slide onto the other; crossings are the re-linking's)."""
+    T = tracks.observed.shape[1]
+    for u in (t - 1, t, t + 1):
+        if not 0 <= u < T:
+            continue
+        others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, u]]
+        if others and (box_overlap(keypoint_boxes(tracks.keypoints[others, u], tracks.confidence[others, u]),
+                                   box[None]) > 0).any():
+            return True
+    return False
+
+
+def _met(tracks: PersonTracks, p: int, t: int, step: int, box, min_iou: float) -> int | None:
+    """The one track observed in frame t over ``box`` (IoU >= ``min_iou``: track p's box in the
+    frame before, ``step`` 1, or after, -1) that begins there (``step`` 1: observed nowhere before
+    t; -1: nowhere after t), or None."""
+    others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, t]]
+    if not others:
+        return None
+    boxes = keypoint_boxes(tracks.keypoints[others, t], tracks.confidence[others, t])
+    over = [q for q, hit in zip(others, box_iou(boxes, box[None]) >= min_iou) if hit]
+    if len(over) != 1:
+        return None
+    q = over[0]
+    seen = np.flatnonzero(tracks.observed[q])
+    return q if (seen[0] == t if step == 1 else seen[-1] == t) else None
+
+
+def _merge(tracks: PersonTracks, p: int, q: int) -> None:
+    """Move track q's observations into track p (they do not overlap in time); q is left empty."""
+    at = tracks.observed[q]
+    tracks.keypoints[p, at], tracks.confidence[p, at], tracks.world[p, at] = \
+        tracks.keypoints[q, at], tracks.confidence[q, at], tracks.world[q, at]
+    tracks.observed[p] |= at
+    tracks.observed[q] = False
+    tracks.keypoints[q], tracks.confidence[q], tracks.world[q] = np.nan, 0.0, np.nan
+
+
 def _fits(found, expected_box, min_iou: float) -> bool:
     box = keypoint_boxes(found[0], found[1])
     return bool(np.isfinite(box).all() and box_iou(box, expected_box) >= min_iou)
@@ -134,16 +293,18 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     Returns
     -------
     tracks : PersonTracks with more observed frames
-    stats : {"crops": crops run, "recovered_gaps": frames filled inside gaps, "extended": frames added at ends}
+    stats : {"crops": crops run (landmark runs on followed ROIs included), "recovered_gaps": frames filled
+        inside gaps, "extended": frames added at ends, "followed": of those, frames found by following,
+        "merged": tracks joined to the one followed into their start (or, backwards, their end)}
     """
     config = config or RecallConfig()
     detection = detection or DetectionConfig()
     tracks = PersonTracks(tracks.keypoints.copy(), tracks.confidence.copy(), tracks.world.copy(),
                           tracks.observed.copy(), tracks.bridged.copy())
-    stats = {"crops": 0, "recovered_gaps": 0, "extended": 0}
+    stats = {"crops": 0, "recovered_gaps": 0, "extended": 0, "followed": 0, "merged": 0}
     if not config.enabled or tracks.n_people == 0:
         return tracks, stats
-    T = tracks.observed.shape[1]
+    T, W = tracks.observed.shape[1], frames.shape[2]  # frames: (T, H, W, 3)
     boxes = predicted_boxes(tracks)
     gaps = _gaps(tracks, boxes)
     found, stats["crops"] = _fill_gaps(frames, detection, gaps, boxes, config, masks)
@@ -151,18 +312,61 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
         for t, person in people.items():
             stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
     with CropDetector(frames, detection, masks) as crops:  # extending a track end goes frame by frame
+        follow = config.follow_turns > 0 and crops.can_follow
+        runs: list[list] = []  # [track, frames followed, led into another track] per followed stretch
         for p in range(tracks.n_people):
+            followable = follow and tracks.observed[p].sum() >= config.follow_min_frames
             for step in (1, -1):
+                pose = None  # the last followed pose: its next ROI is where to look first
+                side = _median_side(tracks, p, step)
+                run: list = []  # this end's stretch of followed frames (an entry of runs)
                 for _ in range(config.max_extend):
                     idx = np.flatnonzero(tracks.observed[p])
+                    if not len(idx):  # merged into another track
+                        break
                     t_edge = idx[-1] if step == 1 else idx[0]
                     t = t_edge + step
                     box = keypoint_boxes(tracks.keypoints[p, t_edge], tracks.confidence[p, t_edge])
-                    if not 0 <= t < T or not np.isfinite(box).all() or _taken(tracks, p, t, box, config.min_iou):
+                    if not 0 <= t < T or not np.isfinite(box).all():
                         break
-                    if not _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
+                    q = None
+                    if _taken(tracks, p, t, box, config.min_iou):
+                        q = _met(tracks, p, t, step, box, config.min_iou) if pose is not None else None
+                        if q is None:
+                            break
+                    elif pose is None and _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
+                        stats["extended"] += 1
+                        continue
+                    elif not followable or (pose is None and (_near_someone(tracks, p, t_edge, box)
+                                                              or box[0] < 1 or box[2] > W - 2)):
+                        break  # beside someone, or leaving the frame: not followed
+                    else:
+                        pose, q = _follow(crops, tracks, p, t, step, side, pose, config)
+                    if q is not None:  # followed into where another track begins: one person
+                        _merge(tracks, p, q)
+                        stats["merged"] += 1
+                        for r in runs:  # the stretches of both tracks led somewhere
+                            if r[0] in (p, q):
+                                r[0], r[2] = p, True
+                        pose, run = None, []
+                        continue
+                    if pose is None:
                         break
+                    if not run:
+                        run = [p, [], False]
+                        runs.append(run)
+                    run[1].append(t)
                     stats["extended"] += 1
+                    stats["followed"] += 1
+        for owner, frames_followed, led in runs:  # a frame or two past an end, leading nowhere: not trusted
+            if not led and 0 < len(frames_followed) < config.follow_min_run:
+                f = frames_followed
+                tracks.keypoints[owner, f], tracks.confidence[owner, f], tracks.world[owner, f] = np.nan, 0.0, np.nan
+                tracks.observed[owner, f] = False
+                stats["extended"] -= len(f)
+                stats["followed"] -= len(f)
         stats["crops"] += crops.crops_run
+    if stats["merged"]:
+        tracks = tracks.select(tracks.observed.any(1))
     tracks.bridged = bridged_frames(tracks.observed, config.max_gap)
     return tracks, stats
