@@ -193,9 +193,10 @@ def test_the_body_roi_turns_with_the_body():
 
 
 def test_a_followed_end_joins_the_track_that_begins_where_it_leads():
-    """_met finds the one track that begins (or, backwards, ends) in a frame over a box, and
-    _merge moves its observations into the followed track; a track already observed before that
-    frame is someone else, and two tracks there are no answer."""
+    """_met finds the one track that begins (or, backwards, ends) in a frame over a box (or
+    since the frame the end was followed from), and _merge moves its observations into the
+    followed track, keeping the followed pose where both have one; a track already observed
+    before is someone else."""
     from anthrotap.mesh.recall import _merge, _met
     from anthrotap.mesh.track import PersonTracks
 
@@ -209,12 +210,16 @@ def test_a_followed_end_joins_the_track_that_begins_where_it_leads():
     tracks = PersonTracks(kp, conf, np.zeros((3, T, 33, 3), np.float32), observed, np.zeros_like(observed))
     followed_box = keypoint_boxes(_person((140, 100), seed=6), np.ones(33))
     assert _met(tracks, 0, 6, 1, followed_box, 0.3) == 1
-    assert _met(tracks, 0, 7, 1, followed_box, 0.3) is None  # track 1 began before frame 7
+    assert _met(tracks, 0, 7, 1, followed_box, 0.3) is None  # track 1 began before frame 7 ...
+    assert _met(tracks, 0, 7, 1, followed_box, 0.3, since=6) == 1  # ... but not before track 0 was followed
     assert _met(tracks, 1, 6, -1, followed_box, 0.3) is None  # track 1 itself is the only one there
     assert _met(tracks, 0, 6, 1, keypoint_boxes(_person((400, 100), seed=6), np.ones(33)), 0.3) is None  # track 2: seen before
+    followed = _person((141, 101), seed=99)  # track 0 followed into frame 6, where track 1 also has a stray find
+    tracks.keypoints[0, 6], tracks.confidence[0, 6], tracks.observed[0, 6] = followed, 1.0, True
     _merge(tracks, 0, 1)
     assert tracks.observed[0].tolist() == [True] * 5 + [False] + [True] * 6 and not tracks.observed[1].any()
     np.testing.assert_array_equal(tracks.keypoints[0, 8], _person((140, 100), seed=8))
+    np.testing.assert_array_equal(tracks.keypoints[0, 6], followed)  # the followed pose is kept
 
 
 def test_an_end_beside_someone_is_not_followed():

@@ -151,7 +151,7 @@ def _turned(roi, turns: int) -> list:
 
 
 def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int, side: float, pose,
-            config: RecallConfig):
+            config: RecallConfig, since: int | None = None):
     """Look for track p in frame t with the landmark model alone: on ``pose``'s next ROI (the
     previous frame's followed pose, if any); else on the ROI the track's landmarks in the frame
     before (``step`` 1; after: -1) give (:func:`_body_roi`) and on squares of ``follow_scales``
@@ -162,8 +162,8 @@ def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int
     the track) when no other track is observed there (box IoU < ``min_iou``).
 
     Returns (pose, None) for an accepted pose; (None, q) where the person found is where track q
-    begins (``step`` 1; ends, -1: :func:`_met`), i.e. track q is this person; (None, None) if
-    nobody was found."""
+    begins (``step`` 1; ends, -1; at the earliest in frame ``since``, where following began:
+    :func:`_met`), i.e. track q is this person; (None, None) if nobody was found."""
     from .blazepose import Roi
 
     rois = [pose.next_roi] if pose is not None else []
@@ -189,7 +189,7 @@ def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int
         if not max(found_box[2] - found_box[0], found_box[3] - found_box[1]) >= config.follow_min_size * side:
             return False  # landmarks heaped on a few pixels (a person leaving at the frame's edge)
         if _taken(tracks, p, t, found_box, config.min_iou):
-            q = _met(tracks, p, t, step, found_box, config.min_iou)
+            q = _met(tracks, p, t, step, found_box, config.min_iou, since)
             if q is not None:
                 starts.append(q)  # the frame is that track's
             return False
@@ -222,10 +222,11 @@ def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
     return False
 
 
-def _met(tracks: PersonTracks, p: int, t: int, step: int, box, min_iou: float) -> int | None:
+def _met(tracks: PersonTracks, p: int, t: int, step: int, box, min_iou: float, since: int | None = None) -> int | None:
     """The one track observed in frame t over ``box`` (IoU >= ``min_iou``: track p's box in the
     frame before, ``step`` 1, or after, -1) that begins there (``step`` 1: observed nowhere before
-    t; -1: nowhere after t), or None."""
+    frame ``since``, the first frame track p was followed into, t by default; -1: nowhere after
+    it), or None."""
     others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, t]]
     if not others:
         return None
@@ -235,12 +236,14 @@ def _met(tracks: PersonTracks, p: int, t: int, step: int, box, min_iou: float) -
         return None
     q = over[0]
     seen = np.flatnonzero(tracks.observed[q])
-    return q if (seen[0] == t if step == 1 else seen[-1] == t) else None
+    since = t if since is None else since
+    return q if (seen[0] >= since if step == 1 else seen[-1] <= since) else None
 
 
 def _merge(tracks: PersonTracks, p: int, q: int) -> None:
-    """Move track q's observations into track p (they do not overlap in time); q is left empty."""
-    at = tracks.observed[q]
+    """Move track q's observations into track p where p has none (in frames both observe, p's
+    followed pose is kept: q's stray detections before its own run); q is left empty."""
+    at = tracks.observed[q] & ~tracks.observed[p]
     tracks.keypoints[p, at], tracks.confidence[p, at], tracks.world[p, at] = \
         tracks.keypoints[q, at], tracks.confidence[q, at], tracks.world[q, at]
     tracks.observed[p] |= at
@@ -331,7 +334,8 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                         break
                     q = None
                     if _taken(tracks, p, t, box, config.min_iou):
-                        q = _met(tracks, p, t, step, box, config.min_iou) if pose is not None else None
+                        q = _met(tracks, p, t, step, box, config.min_iou, run[1][0] if run else t) \
+                            if pose is not None else None
                         if q is None:
                             break
                     elif pose is None and _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
@@ -341,7 +345,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                                                               or box[0] < 1 or box[2] > W - 2)):
                         break  # beside someone, or leaving the frame: not followed
                     else:
-                        pose, q = _follow(crops, tracks, p, t, step, side, pose, config)
+                        pose, q = _follow(crops, tracks, p, t, step, side, pose, config, run[1][0] if run else t)
                     if q is not None:  # followed into where another track begins: one person
                         _merge(tracks, p, q)
                         stats["merged"] += 1
