@@ -1019,19 +1019,20 @@ class CropDetector:
         (:class:`~anthrotap.mesh.blazepose.Roi`) finds people upside down or on their side, whom
         the person detector misses. The ``first`` ROIs are tried in turn (the first to find
         someone wins); if none does, the others are run in turn until one finds someone with a
-        pose flag of at least ``sure``, else the one with the highest pose flag wins. Someone is found where the pose flag reaches ``min_presence`` and ``accept(person,
-        pose)``, if given, takes the person (LiteRT runtime only: see :attr:`can_follow`).
+        pose flag of at least ``sure``, else the one with the highest pose flag wins. Someone is
+        found where the pose flag reaches ``min_presence`` and ``accept(person, pose)``, if given,
+        takes the person (LiteRT runtime only: see :attr:`can_follow`).
 
         Returns None or ((xy (33, 2) px, confidence (33,), world (33, 3)), pose): the person in
         frame pixels, and the :class:`~anthrotap.mesh.blazepose.Pose` (its ``next_roi`` is where
         to look in the next frame; its ``roi`` the ROI that found it); with a mask pool, the
         masks of the people found go into the pool.
         """
-        keep_mask = self.masks is not None
+        keep_mask, frame = self.masks is not None, self.frames[t]
         best = None
         for i, roi in enumerate(rois):
             self.crops_run += 1
-            pose = self._landmarker.landmarks(self.frames[t], roi, keep_mask)
+            pose = self._landmarker.landmarks(frame, roi, keep_mask)
             if pose is None or pose.presence < min_presence or (best is not None and pose.presence <= best[1].presence):
                 continue
             person, A = _in_frame(pose, 1.0, 0.0, 0.0, keep_mask)

@@ -27,9 +27,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from .._process import worker_threads
 from .boxes import box_iou, box_overlap, keypoint_boxes
 from .detect import CropDetector, DetectionConfig, MaskPool
+from .landmarks import BLAZEPOSE_NAMES
 from .track import PersonTracks, bridged_frames, predicted_boxes
 
 __all__ = ["RecallConfig", "recover_missed"]
+
+_SHOULDERS = (BLAZEPOSE_NAMES.index("left_shoulder"), BLAZEPOSE_NAMES.index("right_shoulder"))
+_HIPS = (BLAZEPOSE_NAMES.index("left_hip"), BLAZEPOSE_NAMES.index("right_hip"))
 
 
 class RecallConfig(BaseModel):
@@ -71,13 +75,16 @@ def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: 
     return True
 
 
+def _others_at(tracks: PersonTracks, p: int, t: int) -> tuple[list[int], np.ndarray]:
+    """The tracks other than p observed in frame t, and their keypoint boxes (n, 4)."""
+    others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, t]]
+    return others, keypoint_boxes(tracks.keypoints[others, t], tracks.confidence[others, t])
+
+
 def _taken(tracks: PersonTracks, p: int, t: int, box, min_iou: float) -> bool:
     """True where another track already has a detection overlapping ``box`` in frame t."""
-    others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, t]]
-    if not others:
-        return False
-    boxes = keypoint_boxes(tracks.keypoints[others, t], tracks.confidence[others, t])
-    return bool((box_iou(boxes, box[None]) >= min_iou).any())
+    others, boxes = _others_at(tracks, p, t)
+    return bool(others) and bool((box_iou(boxes, box[None]) >= min_iou).any())
 
 
 def _gaps(tracks: PersonTracks, boxes: np.ndarray) -> list[tuple[int, np.ndarray]]:
@@ -123,9 +130,9 @@ def _body_roi(xy, confidence, min_confidence: float = 0.3):
     from .blazepose import Roi
 
     ok = (np.asarray(confidence) >= min_confidence) & np.isfinite(xy).all(-1)
-    if not ok[[11, 12, 23, 24]].all():
+    if not ok[list(_SHOULDERS + _HIPS)].all():
         return None
-    hip, shoulder = xy[[23, 24]].mean(0), xy[[11, 12]].mean(0)
+    hip, shoulder = xy[list(_HIPS)].mean(0), xy[list(_SHOULDERS)].mean(0)
     up = shoulder - hip
     radius = np.linalg.norm(xy[ok] - hip, axis=-1).max()
     if not np.linalg.norm(up) > 0 or not radius > 0:
@@ -211,13 +218,9 @@ def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
     """True where another track observed in frame t, t - 1 or t + 1 has a box touching ``box``
     (track p's in frame t): a person lost beside someone else is not followed (a ROI there may
     slide onto the other; crossings are the re-linking's)."""
-    T = tracks.observed.shape[1]
-    for u in (t - 1, t, t + 1):
-        if not 0 <= u < T:
-            continue
-        others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, u]]
-        if others and (box_overlap(keypoint_boxes(tracks.keypoints[others, u], tracks.confidence[others, u]),
-                                   box[None]) > 0).any():
+    for u in range(max(t - 1, 0), min(t + 2, tracks.observed.shape[1])):
+        others, boxes = _others_at(tracks, p, u)
+        if others and (box_overlap(boxes, box[None]) > 0).any():
             return True
     return False
 
@@ -227,10 +230,9 @@ def _met(tracks: PersonTracks, p: int, t: int, step: int, box, min_iou: float, s
     frame before, ``step`` 1, or after, -1) that begins there (``step`` 1: observed nowhere before
     frame ``since``, the first frame track p was followed into, t by default; -1: nowhere after
     it), or None."""
-    others = [q for q in range(tracks.n_people) if q != p and tracks.observed[q, t]]
+    others, boxes = _others_at(tracks, p, t)
     if not others:
         return None
-    boxes = keypoint_boxes(tracks.keypoints[others, t], tracks.confidence[others, t])
     over = [q for q, hit in zip(others, box_iou(boxes, box[None]) >= min_iou) if hit]
     if len(over) != 1:
         return None
