@@ -236,3 +236,36 @@ def test_a_person_who_walks_into_shade_is_not_cut():
     assert _onto_someone_else(desc, tracks.observed, 0, changes, 30) == []
     fixed, stats = relink_tracks(frames, tracks, ReidConfig(appearance_cut=0.45))
     assert fixed.n_people == 2 and stats["tracklets"] == 2
+
+
+
+
+def _badged(frames, truth, colour, badge, share):
+    """The frames with a ``badge``-coloured band across the top ``share`` of ``colour``'s shirt."""
+    out = frames.copy()
+    for t, kp in enumerate(truth[colour]):
+        if np.isfinite(kp).all():
+            y0, y1 = kp[I("left_shoulder"), 1], kp[I("left_hip"), 1]
+            x0, x1 = kp[I("right_shoulder"), 0], kp[I("left_shoulder"), 0]
+            cv2.rectangle(out[t], (int(x0), int(y0)), (int(x1), int(y0 + share * (y1 - y0))), badge, -1)
+    return out
+
+
+def test_a_change_of_look_that_comes_only_a_little_closer_to_someone_is_not_a_slide():
+    # red walks into deep shade at frame 20 (0.4 of the brightness: washed out, as the bundled
+    # sample's backlit man). Green, standing apart, wears a band of that shaded red over a tenth
+    # of the shirt: red's new look is a little closer to green's (0.94) than to red's own before
+    # (1.0), which the rule before 2026-12-22 took for a slide onto green. By a margin of 0.1, it is
+    # a change into nobody in particular, and red's track stays whole; where green wears the band
+    # over 40% of the shirt (0.78), it is a slide
+    xs = {"red": np.linspace(60, 200, T), "green": np.full(T, 400.0)}
+    frames, truth = _scene(xs)
+    frames = _shaded(frames, truth, "red", np.arange(20, T), 0.4)
+    shade = tuple(int(0.4 * v) for v in COLOURS["red"][0])
+    tracks = _tracks([[(np.arange(T), truth["red"])], [(np.arange(T), truth["green"])]])
+    for share, slide in ((0.1, False), (0.4, True)):
+        badged = _badged(frames, truth, "green", shade, share)
+        _, old = relink_tracks(badged, tracks, ReidConfig(slide_margin=0.0))
+        _, new = relink_tracks(badged, tracks, ReidConfig())
+        assert old["tracklets"] == 3, "by the old rule, red slid onto green"
+        assert new["tracklets"] == (3 if slide else 2), share

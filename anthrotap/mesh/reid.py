@@ -9,8 +9,9 @@ where two people overlap it may follow the wrong one, and a person who leaves an
 2. **Cut** every track in each episode where its box overlaps another track's (IoU above
    ``contact_iou``), at the frame of the largest overlap: before and after the contact, the
    identities are open again. Also cut (``appearance_cut``) where a track's appearance changes
-   into another track's with no contact near (more than 5 frames from a contact cut): the
-   detector's ROI slid from one person onto another. The pieces are tracklets.
+   into another track's (closer to it by more than ``slide_margin`` than to its own before) with
+   no contact near (more than 5 frames from a contact cut): the detector's ROI slid from one
+   person onto another. The pieces are tracklets.
 3. **Re-link** tracklet ends to later tracklet starts by one assignment (Hungarian): cost =
    Bhattacharyya distance of the mean appearances (end of one, start of the other) + motion
    (distance of the predicted box centre to the start box, in box diagonals, for gaps up to
@@ -75,12 +76,17 @@ class ReidConfig(BaseModel):
                             "make the appearance less sensitive to lighting (a person walking into shade)")
     min_link_frames: int = Field(1, ge=1, description="pieces observed in fewer frames are linked to nothing (specks "
                                  "found now and then in foliage look alike and stay in place)")
+    slide_margin: float = Field(0.1, ge=0, description="an appearance change is a slide onto someone else (and "
+                                "cut) only where the look after it is closer to another track's than to its own "
+                                "before by more than this (0: closer at all, the rule before 2026-12-22; the "
+                                "bundled sample's backlit man came 0.009 closer to the woman's look)")
     lone_window: int = Field(15, ge=1, description="the receiving track must be observed within this many frames")
     appearance_cut: float | None = Field(0.45, gt=0, le=1, description="also cut a track where its appearance "
                                          "changes by more than this (Bhattacharyya distance between the mean "
                                          "appearances of its 5 observed frames before and from a frame, the "
                                          "largest such change within 5 frames) into someone else's (closer to "
-                                         "another track's, within motion_frames, than to its own before): where "
+                                         "another track's, within motion_frames, by more than slide_margin, "
+                                         "than to its own before): where "
                                          "two people pass, the detector's ROI can slide from one onto the other "
                                          "with no other track in contact; the re-link then joins each piece to its "
                                          "own person. None: contacts only (the default before 2026-12-20; "
@@ -205,11 +211,13 @@ def _appearance_cuts(desc: np.ndarray, observed: np.ndarray, threshold: float, h
 
 
 def _onto_someone_else(desc: np.ndarray, observed: np.ndarray, p: int, frames: list[int], window: int,
-                       half: int = _HALF) -> list[int]:
+                       margin: float = 0.0, half: int = _HALF) -> list[int]:
     """Of track ``p``'s appearance changes at ``frames``, those where it changed into someone else:
     the mean appearance of its ``half`` observed frames from the change lies closer to another
-    track's (over that track's frames within ``window`` frames of the change) than to its own
-    ``half`` frames before. A person who turns or walks into shade changes too, but into nobody.
+    track's (over that track's frames within ``window`` frames of the change), by more than
+    ``margin``, than to its own ``half`` frames before. A person who turns or walks into shade
+    changes too, but into nobody; a person whose look is washed out by backlight changes into
+    nobody in particular (about as far from everyone).
 
     desc : (P, T, D) appearance per track and frame; observed : (P, T) bool
     """
@@ -223,7 +231,7 @@ def _onto_someone_else(desc: np.ndarray, observed: np.ndarray, p: int, frames: l
             near = np.flatnonzero(observed[q])
             near = near[np.abs(near - t) <= window]
             other = _mean_desc(desc[q], near) if q != p and len(near) else None
-            if other is not None and _distance(after, other) < own:
+            if other is not None and _distance(after, other) < own - margin:
                 out.append(t)
                 break
     return out
@@ -268,7 +276,7 @@ def relink_tracks(frames, tracks: PersonTracks, config: ReidConfig | None = None
     if config.appearance_cut is not None:
         for p in range(P):
             changes = _appearance_cuts(desc[p], tracks.observed[p], config.appearance_cut)
-            slides = _onto_someone_else(desc, tracks.observed, p, changes, config.motion_frames)
+            slides = _onto_someone_else(desc, tracks.observed, p, changes, config.motion_frames, config.slide_margin)
             # a contact already opens the identities where it is: changes near it add nothing
             cuts[p] = sorted(set(cuts[p]) | {t for t in slides if all(abs(t - u) > _HALF for u in cuts[p])})
     pieces = []  # (track, frames)
