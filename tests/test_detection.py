@@ -388,3 +388,34 @@ def test_a_person_in_a_flip_is_followed_to_where_they_land(sample_video):
     found = keypoint_boxes(joined.keypoints[man[0], air], joined.confidence[man[0], air])
     mid = (found[:, :2] + found[:, 2:]) / 2
     assert ((mid >= path[:2]) & (mid <= path[2:])).all()
+
+
+def test_the_bundled_samples_second_clip_has_one_track_per_person(sample_video):
+    """The second clip of the bundled sample (frames 115-229 of the real clip as JPEGs, read at
+    10 fps: ``anthrotap make-sample``) holds the woman and the man who flips off the box. Through
+    detection, tracking, recall and the re-link, it ends with 2 tracks. The backlit man's look
+    changes at one frame on the box, a little closer to the woman's (seen across the frame) than
+    to his own before; the old slide rule (``slide_margin=0``) cut him there into a third track."""
+    import cv2
+
+    from anthrotap.mesh.recall import RecallConfig, recover_missed
+    from anthrotap.mesh.reid import ReidConfig, relink_tracks
+    from anthrotap.mesh.track import TrackingConfig, drop_short_tracks, track_people
+    from anthrotap.sample import SAMPLE_CLIPS
+
+    _, start, end = SAMPLE_CLIPS[1]
+    frames, _ = read_frames(sample_video, DecodeConfig(max_side=640))
+    def jpeg(f):  # as make-sample writes it and the decode stage reads it back
+        data = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])[1]
+        return cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+    frames = np.stack([jpeg(f) for f in frames[start:end]])
+    config, tracking, recall = DetectionConfig(), TrackingConfig(), RecallConfig()
+    tracks = track_people(detect_people(frames, 10.0, config), tracking.model_copy(update={"min_track_frames": 2}))
+    tracks, stats = recover_missed(frames, tracks, config, recall)
+    assert stats["merged"] == 1, "recall joins the man's flip to his landing"
+    counts = {}
+    for margin in (0.0, ReidConfig().slide_margin):
+        out, _ = relink_tracks(frames, tracks, ReidConfig(slide_margin=margin), recall.max_gap)
+        counts[margin] = drop_short_tracks(out, tracking.min_track_frames, tracking.min_height_px).n_people
+    assert counts == {0.0: 3, 0.1: 2}, counts
