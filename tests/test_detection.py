@@ -390,32 +390,45 @@ def test_a_person_in_a_flip_is_followed_to_where_they_land(sample_video):
     assert ((mid >= path[:2]) & (mid <= path[2:])).all()
 
 
+
 def test_the_bundled_samples_second_clip_has_one_track_per_person(sample_video):
-    """The second clip of the bundled sample (frames 115-229 of the real clip as JPEGs, read at
-    10 fps: ``anthrotap make-sample``) holds the woman and the man who flips off the box. Through
-    detection, tracking, recall and the re-link, it ends with 2 tracks. The backlit man's look
-    changes at one frame on the box, a little closer to the woman's (seen across the frame) than
-    to his own before; the old slide rule (``slide_margin=0``) cut him there into a third track."""
+    """The second clip of the bundled sample (frames 115-229 of the real clip as the JPEGs
+    ``anthrotap make-sample`` writes) holds the woman and the man who flips off the box. Through
+    the stage's steps (detection, tracking, recall, re-link, short tracks dropped) it ends with
+    2 tracks, at 30 fps (as the deployment reads it) and at 10 fps (the CLI's default rate for
+    Let's Dance frames). At 30 fps the landing track began with a stray box, the man's strewn
+    landmarks mid-flip, which kept recall from following him into it (``stray_growth=None``: 3
+    tracks). At 10 fps the backlit man's look changes on the box a little closer to the woman's
+    (seen across the frame) than to his own before, which the old slide rule
+    (``slide_margin=0``) cut into a third track."""
     import cv2
 
     from anthrotap.mesh.recall import RecallConfig, recover_missed
     from anthrotap.mesh.reid import ReidConfig, relink_tracks
-    from anthrotap.mesh.track import TrackingConfig, drop_short_tracks, track_people
+    from anthrotap.mesh.track import TrackingConfig, drop_short_tracks, drop_stray_ends, track_people
     from anthrotap.sample import SAMPLE_CLIPS
 
     _, start, end = SAMPLE_CLIPS[1]
     frames, _ = read_frames(sample_video, DecodeConfig(max_side=640))
+
     def jpeg(f):  # as make-sample writes it and the decode stage reads it back
         data = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 92])[1]
         return cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     frames = np.stack([jpeg(f) for f in frames[start:end]])
-    config, tracking, recall = DetectionConfig(), TrackingConfig(), RecallConfig()
-    tracks = track_people(detect_people(frames, 10.0, config), tracking.model_copy(update={"min_track_frames": 2}))
-    tracks, stats = recover_missed(frames, tracks, config, recall)
-    assert stats["merged"] == 1, "recall joins the man's flip to his landing"
-    counts = {}
-    for margin in (0.0, ReidConfig().slide_margin):
-        out, _ = relink_tracks(frames, tracks, ReidConfig(slide_margin=margin), recall.max_gap)
-        counts[margin] = drop_short_tracks(out, tracking.min_track_frames, tracking.min_height_px).n_people
-    assert counts == {0.0: 3, 0.1: 2}, counts
+    config, recall = DetectionConfig(), RecallConfig()
+
+    found = {fps: detect_people(frames, fps, config) for fps in (30.0, 10.0)}  # the settings below come after
+
+    def people(fps, tracking=TrackingConfig(), reid=ReidConfig()):
+        tracks = track_people(found[fps], tracking.model_copy(update={"min_track_frames": 2}))
+        if tracking.stray_growth is not None:
+            tracks, _ = drop_stray_ends(tracks, tracking.stray_growth, max_gap=tracking.max_gap)
+        tracks, _ = recover_missed(frames, tracks, config, recall)
+        tracks, _ = relink_tracks(frames, tracks, reid, recall.max_gap)
+        return drop_short_tracks(tracks, tracking.min_track_frames, tracking.min_height_px).n_people
+
+    assert people(30.0) == 2
+    assert people(30.0, tracking=TrackingConfig(stray_growth=None)) == 3
+    assert people(10.0) == 2
+    assert people(10.0, reid=ReidConfig(slide_margin=0.0)) == 3

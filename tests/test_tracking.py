@@ -241,3 +241,32 @@ def test_an_end_beside_someone_is_not_followed():
     assert not _near_someone(tracks, 0, 1, box)
     kp[1, 4] = _person((400, 100), seed=9)  # far away
     assert not _near_someone(tracks, 0, 3, box)
+
+
+def test_a_stray_big_box_at_a_track_end_is_dropped():
+    """A track that begins with a box twice the size of its next boxes, barely overlapping them
+    (landmarks strewn round a person mid-flip, which the tracker matched because the person was
+    inside it), loses that first frame; so does a track that ends with one. A person who comes
+    nearer (boxes growing frame by frame) and a person whose first box overlaps the next keep
+    every frame."""
+    from anthrotap.mesh.track import PersonTracks, drop_stray_ends
+
+    T = 12
+    landing = np.stack([_person((300, 250), height=100, seed=1)] * T)
+    landing[0] = _person((200, 150), height=260, seed=3)  # big, up and to the left
+    leaving = np.stack([_person((500, 250), height=100, seed=2)] * T)
+    leaving[-1] = _person((600, 150), height=260, seed=4)
+    nearer = np.stack([_person((100, 250), height=h, seed=5) for h in np.geomspace(60, 240, T)])
+    crouched = np.stack([_person((400, 250), height=100, seed=6)] * T)
+    crouched[0] = _person((400, 250), height=160, seed=7)  # bigger, but over the same place
+    kp = np.stack([landing, leaving, nearer, crouched]).astype(np.float32)
+    conf = np.ones(kp.shape[:3], np.float32)
+    observed = np.ones((4, T), bool)
+    tracks = PersonTracks(kp, conf, np.zeros(kp.shape[:3] + (3,), np.float32), observed, np.zeros_like(observed))
+    out, dropped = drop_stray_ends(tracks, 1.5)
+    assert dropped == 2
+    assert not out.observed[0, 0] and out.observed[0, 1:].all() and np.isnan(out.keypoints[0, 0]).all()
+    assert not out.observed[1, -1] and out.observed[1, :-1].all()
+    assert out.observed[2:].all() and np.array_equal(out.keypoints[2:], kp[2:])
+    assert tracks.observed.all(), "the input is left alone"
+    assert drop_stray_ends(tracks, 3.0)[1] == 0

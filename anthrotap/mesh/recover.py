@@ -33,7 +33,7 @@ from .recall import RecallConfig, recover_missed
 from .reid import ReidConfig, relink_tracks
 from .silhouette import SilhouetteConfig, mask_pool, person_silhouettes
 from ..synth.oracle import OracleConfig
-from .track import PersonTracks, TrackingConfig, drop_short_tracks, track_people
+from .track import PersonTracks, TrackingConfig, drop_short_tracks, drop_stray_ends, track_people
 
 __all__ = ["MeshRecoveryConfig", "MeshSequence", "recover_meshes", "meshes_from_fit", "meshes_from_hmr",
            "meshes_from_oracle", "mesh_arrays", "meshes_from_arrays"]
@@ -212,6 +212,9 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     # short tracks are dropped only after crop re-runs: a person found by the tile search every
     # few frames becomes a full track once the crops fill in the frames between
     tracks = track_people(det, config.tracking.model_copy(update={"min_track_frames": 2}))
+    stray = 0
+    if config.tracking.stray_growth is not None:
+        tracks, stray = drop_stray_ends(tracks, config.tracking.stray_growth, max_gap=config.tracking.max_gap)
     tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall, masks)
     tracks, reid_stats = relink_tracks(frames, tracks, config.reid, config.recall.max_gap)
     tracks = drop_short_tracks(tracks, config.tracking.min_track_frames, config.tracking.min_height_px)
@@ -226,7 +229,8 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     if unexplained.any():  # tracks no body explains: not people (foliage, a trunk, beside someone)
         tracks = tracks.select(~unexplained)
         fit = BodyFit(**{f.name: getattr(fit, f.name)[~unexplained] for f in fields(BodyFit)})
-    stats = {"detected_per_frame": det.count.tolist(), "reid": reid_stats, "recall": recall_stats,
+    stats = {"detected_per_frame": det.count.tolist(), "stray_ends_dropped": stray, "reid": reid_stats,
+             "recall": recall_stats,
              "orientation": orientation_stats, "unexplained_tracks": int(unexplained.sum()),
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),
              "silhouette_frames": int(silhouettes.ok.sum()) if silhouettes is not None else 0}

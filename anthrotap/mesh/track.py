@@ -19,7 +19,8 @@ from .boxes import box_iou, keypoint_boxes
 from .detect import Detections
 from .landmarks import BLAZEPOSE_FLIP
 
-__all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "predicted_boxes", "drop_short_tracks"]
+__all__ = ["TrackingConfig", "PersonTracks", "track_people", "bridged_frames", "predicted_boxes", "drop_short_tracks",
+           "drop_stray_ends"]
 
 _BIG = 1e6
 
@@ -38,6 +39,12 @@ class TrackingConfig(BaseModel):
                                  "pose-like specks in foliage or texture, too small to label")
     min_confidence: float = Field(0.3, ge=0, le=1, description="keypoints below this do not count for matching")
     duplicate_distance: float = Field(0.15, ge=0, description="merge detections closer than this (box diagonals)")
+    stray_growth: float | None = Field(1.5, gt=1, description="drop a track's first or last observation whose "
+                                       "keypoint box's diagonal is more than this times the median of the track's "
+                                       "next 5 observed boxes and overlaps the nearest of them by IoU < 0.3 (a "
+                                       "detection with landmarks strewn round the person, mid-flip: it hid where "
+                                       "the bundled sample's landing track begins); None: keep every frame "
+                                       "(drop_stray_ends)")
 
 
 @dataclass
@@ -211,3 +218,34 @@ def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: floa
             median = np.array([np.nanmedian(h) if np.isfinite(h).any() else 0.0 for h in heights])
         keep &= median >= min_height_px
     return tracks.select(keep)
+
+
+def drop_stray_ends(tracks: PersonTracks, max_growth: float = 1.5, window: int = 5,
+                    max_gap: int = 15) -> tuple[PersonTracks, int]:
+    """Drop a track's first or last observation where its keypoint box is far bigger than the
+    track's next ``window`` observed boxes: its box's diagonal more than ``max_growth`` times their
+    median, and overlapping the nearest of them by box IoU under 0.3. Such a frame is a detection
+    of the person with landmarks strewn round them (mid-flip, backlit), or of nobody, that the
+    tracker took because the person was inside its box; it hides where the track truly begins.
+
+    Returns the tracks (a copy where any frame is dropped) and the number of frames dropped.
+    """
+    boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
+    diag = np.hypot(boxes[..., 2] - boxes[..., 0], boxes[..., 3] - boxes[..., 1])
+    drop = np.zeros_like(tracks.observed)
+    for p in range(tracks.n_people):
+        idx = np.flatnonzero(tracks.observed[p])
+        if len(idx) <= window:
+            continue
+        for end, rest in ((idx[0], idx[1:1 + window]), (idx[-1], idx[-1 - window:-1])):
+            near = rest[0] if end == idx[0] else rest[-1]
+            if (diag[p, end] > max_growth * np.median(diag[p, rest])
+                    and box_iou(boxes[p, end], boxes[p, near]) < 0.3):
+                drop[p, end] = True
+    n = int(drop.sum())
+    if not n:
+        return tracks, 0
+    observed = tracks.observed & ~drop
+    kp, conf, world = tracks.keypoints.copy(), tracks.confidence.copy(), tracks.world.copy()
+    kp[drop], conf[drop], world[drop] = np.nan, 0.0, np.nan
+    return PersonTracks(kp, conf, world, observed, bridged_frames(observed, max_gap)), n
