@@ -6,7 +6,9 @@ keypoint distance (in units of the person's box diagonal) and 1 - box IoU. Match
 than ``max_cost`` are refused. A track unseen for more than ``max_gap`` frames ends; shorter
 gaps are bridged (same identity; the frames are marked ``bridged``). Tracks observed in fewer
 than ``min_track_frames`` frames are dropped. Near-duplicate detections of one person in a frame
-are merged first.
+are merged first. :func:`drop_stray_ends` drops a track's first or last frame whose box is far
+bigger than its next ones (landmarks strewn round a person mid-flip, taken by the tracker
+because the person was inside the box).
 """
 
 from dataclasses import dataclass
