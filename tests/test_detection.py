@@ -390,7 +390,6 @@ def test_a_person_in_a_flip_is_followed_to_where_they_land(sample_video):
     assert ((mid >= path[:2]) & (mid <= path[2:])).all()
 
 
-
 def test_the_bundled_samples_second_clip_has_one_track_per_person(sample_video):
     """The second clip of the bundled sample (frames 115-229 of the real clip as the JPEGs
     ``anthrotap make-sample`` writes) holds the woman and the man who flips off the box. Through
@@ -422,8 +421,7 @@ def test_the_bundled_samples_second_clip_has_one_track_per_person(sample_video):
 
     def people(fps, tracking=TrackingConfig(), reid=ReidConfig()):
         tracks = track_people(found[fps], tracking.model_copy(update={"min_track_frames": 2}))
-        if tracking.stray_growth is not None:
-            tracks, _ = drop_stray_ends(tracks, tracking.stray_growth, max_gap=tracking.max_gap)
+        tracks, _ = drop_stray_ends(tracks, tracking.stray_growth, max_gap=tracking.max_gap)
         tracks, _ = recover_missed(frames, tracks, config, recall)
         tracks, _ = relink_tracks(frames, tracks, reid, recall.max_gap)
         return drop_short_tracks(tracks, tracking.min_track_frames, tracking.min_height_px).n_people

@@ -238,8 +238,6 @@ def test_a_person_who_walks_into_shade_is_not_cut():
     assert fixed.n_people == 2 and stats["tracklets"] == 2
 
 
-
-
 def _badged(frames, truth, colour, badge, share):
     """The frames with a ``badge``-coloured band across the top ``share`` of ``colour``'s shirt."""
     out = frames.copy()

@@ -334,10 +334,9 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                     box = keypoint_boxes(tracks.keypoints[p, t_edge], tracks.confidence[p, t_edge])
                     if not 0 <= t < T or not np.isfinite(box).all():
                         break
-                    q = None
+                    q, since = None, run[1][0] if run else t  # since: the stretch's first followed frame
                     if _taken(tracks, p, t, box, config.min_iou):
-                        q = _met(tracks, p, t, step, box, config.min_iou, run[1][0] if run else t) \
-                            if pose is not None else None
+                        q = _met(tracks, p, t, step, box, config.min_iou, since) if pose is not None else None
                         if q is None:
                             break
                     elif pose is None and _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
@@ -347,7 +346,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                                                               or box[0] < 1 or box[2] > W - 2)):
                         break  # beside someone, or leaving the frame: not followed
                     else:
-                        pose, q = _follow(crops, tracks, p, t, step, side, pose, config, run[1][0] if run else t)
+                        pose, q = _follow(crops, tracks, p, t, step, side, pose, config, since)
                     if q is not None:  # followed into where another track begins: one person
                         _merge(tracks, p, q)
                         stats["merged"] += 1

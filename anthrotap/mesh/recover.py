@@ -212,9 +212,7 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     # short tracks are dropped only after crop re-runs: a person found by the tile search every
     # few frames becomes a full track once the crops fill in the frames between
     tracks = track_people(det, config.tracking.model_copy(update={"min_track_frames": 2}))
-    stray = 0
-    if config.tracking.stray_growth is not None:
-        tracks, stray = drop_stray_ends(tracks, config.tracking.stray_growth, max_gap=config.tracking.max_gap)
+    tracks, stray = drop_stray_ends(tracks, config.tracking.stray_growth, max_gap=config.tracking.max_gap)
     tracks, recall_stats = recover_missed(frames, tracks, config.detection, config.recall, masks)
     tracks, reid_stats = relink_tracks(frames, tracks, config.reid, config.recall.max_gap)
     tracks = drop_short_tracks(tracks, config.tracking.min_track_frames, config.tracking.min_height_px)

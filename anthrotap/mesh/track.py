@@ -222,7 +222,7 @@ def drop_short_tracks(tracks: PersonTracks, min_frames: int, min_height_px: floa
     return tracks.select(keep)
 
 
-def drop_stray_ends(tracks: PersonTracks, max_growth: float = 1.5, window: int = 5,
+def drop_stray_ends(tracks: PersonTracks, max_growth: float | None = 1.5, window: int = 5,
                     max_gap: int = 15) -> tuple[PersonTracks, int]:
     """Drop a track's first or last observation where its keypoint box is far bigger than the
     track's next ``window`` observed boxes: its box's diagonal more than ``max_growth`` times their
@@ -230,8 +230,11 @@ def drop_stray_ends(tracks: PersonTracks, max_growth: float = 1.5, window: int =
     of the person with landmarks strewn round them (mid-flip, backlit), or of nobody, that the
     tracker took because the person was inside its box; it hides where the track truly begins.
 
-    Returns the tracks (a copy where any frame is dropped) and the number of frames dropped.
+    Returns the tracks (a copy where any frame is dropped) and the number of frames dropped
+    (``max_growth`` None: the tracks as they are, 0).
     """
+    if max_growth is None:
+        return tracks, 0
     boxes = keypoint_boxes(tracks.keypoints, tracks.confidence)
     diag = np.hypot(boxes[..., 2] - boxes[..., 0], boxes[..., 3] - boxes[..., 1])
     drop = np.zeros_like(tracks.observed)
