@@ -208,6 +208,30 @@ class MaskPool:
         square = np.array([left, top, left + size, top + size], np.float32)
         return box.astype(np.float32), square, np.clip(out * 255 + 0.5, 0, 255).astype(np.uint8)
 
+    def cover(self, t: int, boxes, shape_hw, min_iou: float = 0.3, grow: int = 2) -> np.ndarray | None:
+        """(H, W) bool: the pixels of frame t that the people with these keypoint boxes (n, 4) cover,
+        from each box's best mask in the pool (:meth:`best`; mask >= 0.5), grown by ``grow`` px;
+        None where no box has a mask."""
+        H, W = (int(v) for v in shape_hw)
+        out, any_mask = np.zeros((H, W), np.uint8), False
+        for box in np.asarray(boxes, np.float32).reshape(-1, 4):
+            got = self.best(t, box, min_iou) if np.isfinite(box).all() else None
+            if got is None:
+                continue
+            (x0, y0, x1, y1), mask = got
+            n = max(int(round(x1 - x0)), 1)
+            inside = cv2.resize(mask, (n, n), interpolation=cv2.INTER_LINEAR) >= 0.5
+            left, top = int(round(x0)), int(round(y0))
+            sx0, sy0, sx1, sy1 = max(left, 0), max(top, 0), min(left + n, W), min(top + n, H)
+            if sx1 > sx0 and sy1 > sy0:
+                out[sy0:sy1, sx0:sx1] |= inside[sy0 - top:sy1 - top, sx0 - left:sx1 - left]
+                any_mask = True
+        if not any_mask:
+            return None
+        if grow > 0:
+            out = cv2.dilate(out, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+        return out.astype(bool)
+
     def best(self, t: int, box, min_iou: float):
         """(square (4,), mask (S, S) float32 in [0, 1]) of the entry of frame t whose person box
         overlaps ``box`` most (IoU >= ``min_iou``), or None."""
@@ -939,6 +963,26 @@ def _new_people(found, candidates) -> list[int]:
     return extra
 
 
+def paint_out(frame, hidden, box, scale: float) -> np.ndarray:
+    """``frame`` (H, W, 3) uint8 with the ``hidden`` (H, W) bool pixels inpainted (OpenCV's Telea
+    method) inside the square :func:`square_crop` takes round ``box`` (a copy; the frame is left
+    alone): someone standing in front of a person is removed before the landmark model looks."""
+    H, W = frame.shape[:2]
+    x0, y0, x1, y1 = np.asarray(box, np.float64)
+    size = max(x1 - x0, y1 - y0, 8.0) * scale
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    sx0, sy0 = max(int(np.floor(cx - size / 2)) - 4, 0), max(int(np.floor(cy - size / 2)) - 4, 0)
+    sx1, sy1 = min(int(np.ceil(cx + size / 2)) + 4, W), min(int(np.ceil(cy + size / 2)) + 4, H)
+    out = np.array(frame, np.uint8, copy=True)
+    if sx1 <= sx0 or sy1 <= sy0:
+        return out
+    window = np.ascontiguousarray(out[sy0:sy1, sx0:sx1])
+    hole = np.asarray(hidden[sy0:sy1, sx0:sx1], np.uint8)
+    if hole.any():
+        out[sy0:sy1, sx0:sx1] = cv2.inpaint(window, hole, 3, cv2.INPAINT_TELEA)
+    return out
+
+
 def square_crop(frame, box, scale: float, side: int):
     """The square around ``box`` (4,) x0, y0, x1, y1 px, ``scale`` times its longer side, from
     ``frame`` (H, W, 3), black outside the frame and resized to ``side`` x ``side``.
@@ -983,14 +1027,20 @@ class CropDetector:
         if self.config.runtime != "litert":
             self._landmarker.close()
 
-    def detect(self, t: int, box):
+    def detect(self, t: int, box, hidden: np.ndarray | None = None):
         """Find one person in frame t near ``box`` (4,) x0, y0, x1, y1 pixels.
+
+        hidden : None or (H, W) bool, pixels painted out of the crop first (:func:`paint_out`:
+            the people in front of the one looked for)
 
         Returns None or (xy (33, 2) px, confidence (33,), world (33, 3)) in pixels of the frames;
         with a mask pool, the person's mask goes into it (whether or not the caller keeps the result:
         the pool is searched by box).
         """
-        square = square_crop(self.frames[t], box, self.config.crop_scale, self.config.crop_side)
+        frame = self.frames[t]
+        if hidden is not None:
+            frame = paint_out(frame, hidden, box, self.config.crop_scale)
+        square = square_crop(frame, box, self.config.crop_scale, self.config.crop_side)
         if square is None:
             return None
         crop, left, top, size = square

@@ -17,6 +17,12 @@ on a track that begins there, the two are joined. Not followed: ends whose box t
 track's (a ROI there may slide onto the other person) or the frame's left or right edge (a
 person leaving); a run of fewer than ``follow_min_run`` followed frames that leads into no
 other track is not kept.
+
+Where a track end meets another track (the person went behind someone: the crop there shows the
+one in front, whose track has them), the crop is run again with the other people's own
+segmentation masks (from the detection runs' pool) inpainted away (``paint_others``), so the
+landmark model sees what is left of the person behind; a find with most of its sure landmarks
+on the painted pixels is refused.
 """
 
 from concurrent.futures import ThreadPoolExecutor
@@ -64,6 +70,13 @@ class RecallConfig(BaseModel):
                                 "e.g. someone going behind an occluder, found the wrong person on the renders)")
     follow_min_frames: int = Field(5, ge=1, description="tracks observed in fewer frames are not followed "
                                    "(specks)")
+    paint_others: bool = Field(True, description=(
+        "where a track end meets another track (boxes touching) and the crop there finds nobody new, crop again "
+        "with the other people's segmentation masks painted out: finds the person behind in a crossing "
+        "(needs the mask pool; docs/mesh_recovery.md, '2026-12-22, night')"))
+    paint_max_hidden: float = Field(0.5, ge=0, le=1, description=(
+        "a person found on a painted crop is kept only if at most this share of their sure landmarks (confidence "
+        ">= 0.5) lie on the painted pixels (more: landmarks guessed where the person in front was)"))
 
 
 def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: float) -> bool:
@@ -214,6 +227,29 @@ def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int
     return pose, None
 
 
+def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, p: int, t: int, box,
+                    config: RecallConfig) -> bool:
+    """Crop round ``box`` in frame t again with the other tracks whose boxes touch it there painted
+    out (their masks from the pool), and give track p the person found. False (track p left alone)
+    where nobody is found, the find's box is not over ``box`` (IoU < ``min_iou``), or more than
+    ``paint_max_hidden`` of its sure landmarks lie on painted pixels."""
+    others, boxes = _others_at(tracks, p, t)
+    near = box_overlap(boxes, box[None]) > 0 if others else np.zeros(0, bool)
+    H, W = crops.frames.shape[1:3]
+    hidden = masks.cover(t, boxes[near], (H, W)) if near.any() else None
+    if hidden is None:
+        return False
+    found = crops.detect(t, box, hidden)
+    if found is None or not _fits(found, box, config.min_iou):
+        return False
+    xy, conf = found[0], found[1]
+    sure = (conf >= 0.5) & np.isfinite(xy).all(-1)
+    ij = np.clip(np.round(xy[sure]).astype(int), 0, [W - 1, H - 1])
+    if sure.any() and hidden[ij[:, 1], ij[:, 0]].mean() > config.paint_max_hidden:
+        return False
+    return _accept(tracks, p, t, found, box, config.min_iou)
+
+
 def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
     """True where another track observed in frame t, t - 1 or t + 1 has a box touching ``box``
     (track p's in frame t): a person lost beside someone else is not followed (a ROI there may
@@ -300,13 +336,14 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     tracks : PersonTracks with more observed frames
     stats : {"crops": crops run (landmark runs on followed ROIs included), "recovered_gaps": frames filled
         inside gaps, "extended": frames added at ends, "followed": of those, frames found by following,
-        "merged": tracks joined to the one followed into their start (or, backwards, their end)}
+        "painted": of those, frames found on crops with the other people painted out, "merged": tracks
+        joined to the one followed into their start (or, backwards, their end)}
     """
     config = config or RecallConfig()
     detection = detection or DetectionConfig()
     tracks = PersonTracks(tracks.keypoints.copy(), tracks.confidence.copy(), tracks.world.copy(),
                           tracks.observed.copy(), tracks.bridged.copy())
-    stats = {"crops": 0, "recovered_gaps": 0, "extended": 0, "followed": 0, "merged": 0}
+    stats = {"crops": 0, "recovered_gaps": 0, "extended": 0, "followed": 0, "painted": 0, "merged": 0}
     if not config.enabled or tracks.n_people == 0:
         return tracks, stats
     T, W = tracks.observed.shape[1], frames.shape[2]  # frames: (T, H, W, 3)
@@ -318,6 +355,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
             stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
     with CropDetector(frames, detection, masks) as crops:  # extending a track end goes frame by frame
         follow = config.follow_turns > 0 and crops.can_follow
+        paint = config.paint_others and masks is not None
         runs: list[list] = []  # [track, frames followed, led into another track] per followed stretch
         for p in range(tracks.n_people):
             followable = follow and tracks.observed[p].sum() >= config.follow_min_frames
@@ -337,10 +375,19 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                     q, since = None, run[1][0] if run else t  # since: the stretch's first followed frame
                     if _taken(tracks, p, t, box, config.min_iou):
                         q = _met(tracks, p, t, step, box, config.min_iou, since) if pose is not None else None
-                        if q is None:
+                        if q is None and not (pose is None and paint
+                                              and _accept_painted(crops, masks, tracks, p, t, box, config)):
                             break
+                        if q is None:  # the person behind, found with the one in front painted out
+                            stats["extended"] += 1
+                            stats["painted"] += 1
+                            continue
                     elif pose is None and _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
                         stats["extended"] += 1
+                        continue
+                    elif pose is None and paint and _accept_painted(crops, masks, tracks, p, t, box, config):
+                        stats["extended"] += 1
+                        stats["painted"] += 1
                         continue
                     elif not followable or (pose is None and (_near_someone(tracks, p, t_edge, box)
                                                               or box[0] < 1 or box[2] > W - 2)):
