@@ -96,3 +96,42 @@ def test_the_person_behind_is_found_once_the_one_in_front_is_painted_out(crossin
         own = seen_on[p][off.observed[p]]  # whom the track was on before
         person = np.bincount(own[own >= 0]).argmax()
         assert seen_on[p, t] == person, (p, t)
+
+
+@pytest.fixture(scope="module")
+def leave_and_return(body):
+    """Two people, one of whom walks out of view and comes back (the benchmark's "2p leave+return"
+    scene, 30 fps, 60 frames): tracks with bridged gaps while the two pass each other."""
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=60, fps=30, seed=9, leave_and_return=True,
+                                       depth_range_m=(4.0, 6.0)), body)
+    video = render_scene(scene, body.rest_vertices, style="person")
+    masks = mask_pool()
+    tracks = track_people(detect_people(video, 30.0, DetectionConfig(), masks), TrackingConfig(min_track_frames=2))
+    tracks, _ = drop_stray_ends(tracks)
+    K = scene.intrinsics
+    return video, tracks, masks, pinhole(scene.vertices.astype(np.float64), K.fx, K.fy, K.cx, K.cy)
+
+
+def test_a_gap_crop_that_finds_another_tracks_person_is_refused(leave_and_return):
+    """A crop in a bridged gap can show the other person, whose own track has them in that frame;
+    taking that find put the other person's landmarks on the track (gap_taken_iou=1: only an
+    identical box refused). Refused, every frame a gap crop fills lies on the track's own person
+    (the one most of its detections lie on), and on nobody another track holds in that frame."""
+    video, tracks, masks, truth = leave_and_return
+    follow_off = dict(follow_turns=0)  # no merges: the tracks keep their indices
+    old, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(gap_taken_iou=1.0, **follow_off), masks)
+    new, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(**follow_off), masks)
+
+    def gap_frames(out):
+        seen = _on_whom(out, truth)
+        own = [np.bincount(seen[p][tracks.observed[p] & (seen[p] >= 0)]).argmax() for p in range(out.n_people)]
+        filled = out.observed & ~tracks.observed
+        wrong = [(p, t) for p, t in zip(*np.nonzero(filled)) if seen[p, t] != own[p]]
+        shared = [(p, t) for p, t in zip(*np.nonzero(filled))
+                  if any(q != p and out.observed[q, t] and seen[q, t] == seen[p, t] for q in range(out.n_people))]
+        return int(filled.sum()), wrong, shared
+
+    n_old, wrong_old, _ = gap_frames(old)
+    n_new, wrong_new, shared_new = gap_frames(new)
+    assert len(wrong_old) >= 2, "the reason for the rule: old gap crops landed on the other person"
+    assert n_new >= 2 and wrong_new == [] and shared_new == []
