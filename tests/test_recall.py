@@ -114,25 +114,24 @@ def leave_and_return(body):
 
 def test_a_gap_crop_that_finds_another_tracks_person_is_refused(leave_and_return):
     """A crop in a bridged gap can show the other person, whose own track has them in that frame;
-    taking that find put the other person's landmarks on the track (gap_same_distance=0: none
-    refused; here in three frames in a row, each within 0.02 box diagonals of the other track's
-    landmarks). Refused, those frames are no longer on the wrong person, and no frame the crops
-    fill lies on the wrong person that did not before."""
+    taking that find put the other person's landmarks on the track (gap_taken_iou=1: only an
+    identical box refused). Refused, every frame a gap crop fills lies on the track's own person
+    (the one most of its detections lie on), and on nobody another track holds in that frame."""
     video, tracks, masks, truth = leave_and_return
     follow_off = dict(follow_turns=0)  # no merges: the tracks keep their indices
-    old, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(gap_same_distance=0.0, **follow_off), masks)
+    old, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(gap_taken_iou=1.0, **follow_off), masks)
     new, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(**follow_off), masks)
 
-    def wrong_frames(out):
-        """The frames the crops filled that lie on someone else than the track's own person (the one
-        most of its detections lie on)."""
+    def gap_frames(out):
         seen = _on_whom(out, truth)
         own = [np.bincount(seen[p][tracks.observed[p] & (seen[p] >= 0)]).argmax() for p in range(out.n_people)]
         filled = out.observed & ~tracks.observed
-        return {(int(p), int(t)) for p, t in zip(*np.nonzero(filled)) if seen[p, t] != own[p]}, int(filled.sum())
+        wrong = [(p, t) for p, t in zip(*np.nonzero(filled)) if seen[p, t] != own[p]]
+        shared = [(p, t) for p, t in zip(*np.nonzero(filled))
+                  if any(q != p and out.observed[q, t] and seen[q, t] == seen[p, t] for q in range(out.n_people))]
+        return int(filled.sum()), wrong, shared
 
-    wrong_old, _ = wrong_frames(old)
-    wrong_new, filled_new = wrong_frames(new)
-    assert len(wrong_old) >= 3, "the reason for the rule: old gap crops landed on the other person"
-    assert wrong_new <= wrong_old and len(wrong_old - wrong_new) >= 3
-    assert filled_new >= 2
+    n_old, wrong_old, _ = gap_frames(old)
+    n_new, wrong_new, shared_new = gap_frames(new)
+    assert len(wrong_old) >= 2, "the reason for the rule: old gap crops landed on the other person"
+    assert n_new >= 2 and wrong_new == [] and shared_new == []

@@ -34,7 +34,7 @@ from .._process import worker_threads
 from .boxes import box_iou, box_overlap, keypoint_boxes
 from .detect import CropDetector, DetectionConfig, MaskPool
 from .landmarks import BLAZEPOSE_NAMES
-from .track import PersonTracks, _pair_cost, bridged_frames, predicted_boxes
+from .track import PersonTracks, bridged_frames, predicted_boxes
 
 __all__ = ["RecallConfig", "recover_missed"]
 
@@ -74,10 +74,9 @@ class RecallConfig(BaseModel):
         "where a track end meets another track (boxes touching) and the crop there finds nobody new, crop again "
         "with the other people's segmentation masks painted out: finds the person behind in a crossing "
         "(needs the mask pool; docs/mesh_recovery.md, '2026-12-22, night')"))
-    gap_same_distance: float = Field(0.04, ge=0, description=(
-        "a gap crop's find whose sure landmarks lie within this mean distance (box diagonals; as labelled or "
-        "mirrored left-right) of another track's in that frame is that track's person, and is refused (then the "
-        "crop is tried with the others painted out; 0: none refused)"))
+    gap_taken_iou: float = Field(0.5, ge=0, le=1, description=(
+        "a gap crop's find whose box overlaps another track's box in that frame by this IoU or more is that "
+        "track's person, and is refused (then the crop is tried with the others painted out)"))
     paint_max_hidden: float = Field(0.5, ge=0, le=1, description=(
         "a person found on a painted crop is kept only if at most this share of their sure landmarks (confidence "
         ">= 0.5) lie on the painted pixels (more: landmarks guessed where the person in front was)"))
@@ -113,14 +112,13 @@ def _gaps(tracks: PersonTracks, boxes: np.ndarray) -> list[tuple[int, np.ndarray
     return out
 
 
-def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray, others: tuple,
+def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray, others: np.ndarray,
               config: RecallConfig, masks: MaskPool | None) -> tuple[dict, int]:
     """Crops of one gap, inwards from both ends (alternating), each side stopping after
     ``gap_misses`` crops in a row without an accepted person (0: every frame).
 
     boxes : (T, 4) the track's expected boxes
-    others : (keypoints (T, n, 33, 2), confidence (T, n, 33)) of the other tracks, confidence 0
-        where not observed
+    others : (T, n, 4) the other tracks' keypoint boxes, NaN where not observed
     masks : the pool to paint the others out from (None: no painted crops)
 
     Returns {t: person} accepted and how many of them painted crops found.
@@ -134,13 +132,11 @@ def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray,
             side = 1 - side
         i = left if side == 0 else right
         t = int(frames_in_gap[i])
-        there = others[1][t].max(-1) > 0  # (n,) the others observed in frame t
-        kp, conf = others[0][t][there], others[1][t][there]
+        there = others[t][np.isfinite(others[t]).all(-1)]
         found = crops.detect(t, boxes[t])
-        if found is None or not _fits(found, boxes[t], config.min_iou) or _theirs(found, kp, conf, config):
-            found = _painted_find(crops, masks, t, boxes[t], keypoint_boxes(kp, conf).reshape(-1, 4), config) \
-                if masks is not None else None
-            if found is not None and _theirs(found, kp, conf, config):
+        if found is None or not _fits(found, boxes[t], config.min_iou) or _theirs(found, there, config.gap_taken_iou):
+            found = _painted_find(crops, masks, t, boxes[t], there, config) if masks is not None else None
+            if found is not None and _theirs(found, there, config.gap_taken_iou):
                 found = None
             painted += found is not None
         if found is not None:
@@ -156,16 +152,12 @@ def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray,
     return out, painted
 
 
-def _theirs(found, keypoints: np.ndarray, confidence: np.ndarray, config: RecallConfig) -> bool:
-    """True where the landmarks of ``found`` lie within ``gap_same_distance`` of those of one of the
-    people given (keypoints (n, 33, 2), confidence (n, 33)): the same person, found again."""
-    if not len(keypoints) or config.gap_same_distance <= 0:
+def _theirs(found, others: np.ndarray, min_iou: float) -> bool:
+    """True where the keypoint box of ``found`` overlaps one of ``others`` (n, 4) by IoU >= min_iou."""
+    if not len(others):
         return False
-    ok = lambda c: c >= 0.5
-    xy, conf = found[0][None], found[1][None]
-    distance = _pair_cost(keypoints, ok(confidence), keypoint_boxes(keypoints, confidence), xy, ok(conf),
-                          keypoint_boxes(xy, conf), 0.0)[:, 0]
-    return bool((distance < config.gap_same_distance).any())
+    box = keypoint_boxes(found[0], found[1])
+    return bool((box_iou(others, box[None]) >= min_iou).any())
 
 
 def _body_roi(xy, confidence, min_confidence: float = 0.3):
@@ -345,16 +337,14 @@ def _fill_gaps(frames, detection: DetectionConfig, gaps: list, boxes: np.ndarray
         return [], 0, 0
     n = min(worker_threads(), max(1, len(gaps) // 2))
     parts = [list(range(i, len(gaps), n)) for i in range(n)]
-    conf = np.where(tracks.observed[..., None], tracks.confidence, 0.0)  # (P, T, 33)
+    seen = keypoint_boxes(tracks.keypoints, tracks.confidence)  # (P, T, 4)
+    seen[~tracks.observed] = np.nan
     before = masks.copy() if masks is not None and config.paint_others else None
-
-    def others(p):  # the tracks other than p, time first
-        rest = np.arange(tracks.n_people) != p
-        return tracks.keypoints[rest].transpose(1, 0, 2, 3), conf[rest].transpose(1, 0, 2)
 
     def run(part):
         with CropDetector(frames, detection, masks) as crops:
-            walks = [_walk_gap(crops, gaps[g][1], boxes[gaps[g][0]], others(gaps[g][0]), config, before) for g in part]
+            walks = [_walk_gap(crops, gaps[g][1], boxes[gaps[g][0]], np.delete(seen, gaps[g][0], 0).transpose(1, 0, 2),
+                               config, before) for g in part]
             return walks, crops.crops_run
 
     if n == 1:
