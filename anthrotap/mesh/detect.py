@@ -208,12 +208,6 @@ class MaskPool:
         square = np.array([left, top, left + size, top + size], np.float32)
         return box.astype(np.float32), square, np.clip(out * 255 + 0.5, 0, 255).astype(np.uint8)
 
-    def copy(self) -> "MaskPool":
-        """A pool holding the entries this one holds now (entries added to either later stay apart)."""
-        pool = MaskPool(self.side, self.scale)
-        pool.entries = {t: list(found) for t, found in self.entries.items()}
-        return pool
-
     def cover(self, t: int, boxes, shape_hw, min_iou: float = 0.3, grow: int = 2) -> np.ndarray | None:
         """(H, W) bool: the pixels of frame t that the people with these keypoint boxes (n, 4) cover,
         from each box's best mask in the pool (:meth:`best`; mask >= 0.5), grown by ``grow`` px;

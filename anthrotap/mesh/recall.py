@@ -74,9 +74,6 @@ class RecallConfig(BaseModel):
         "where a track end meets another track (boxes touching) and the crop there finds nobody new, crop again "
         "with the other people's segmentation masks painted out: finds the person behind in a crossing "
         "(needs the mask pool; docs/mesh_recovery.md, '2026-12-22, night')"))
-    gap_taken_iou: float = Field(0.5, ge=0, le=1, description=(
-        "a gap crop's find whose box overlaps another track's box in that frame by this IoU or more is that "
-        "track's person, and is refused (then the crop is tried with the others painted out)"))
     paint_max_hidden: float = Field(0.5, ge=0, le=1, description=(
         "a person found on a painted crop is kept only if at most this share of their sure landmarks (confidence "
         ">= 0.5) lie on the painted pixels (more: landmarks guessed where the person in front was)"))
@@ -112,34 +109,19 @@ def _gaps(tracks: PersonTracks, boxes: np.ndarray) -> list[tuple[int, np.ndarray
     return out
 
 
-def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray, others: np.ndarray,
-              config: RecallConfig, masks: MaskPool | None) -> tuple[dict, int]:
-    """Crops of one gap, inwards from both ends (alternating), each side stopping after
-    ``gap_misses`` crops in a row without an accepted person (0: every frame).
-
-    boxes : (T, 4) the track's expected boxes
-    others : (T, n, 4) the other tracks' keypoint boxes, NaN where not observed
-    masks : the pool to paint the others out from (None: no painted crops)
-
-    Returns {t: person} accepted and how many of them painted crops found.
-    """
-    out, left, right, painted = {}, 0, len(frames_in_gap) - 1, 0
+def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray, min_iou: float, misses: int) -> dict:
+    """Crops of one gap, inwards from both ends (alternating), each side stopping after ``misses``
+    crops in a row without an accepted person (0: every frame). Returns {t: person} accepted."""
+    out, left, right = {}, 0, len(frames_in_gap) - 1
     missed = [0, 0]
     side = 0
-    misses = config.gap_misses
     while left <= right and (not misses or min(missed) < misses):
         if misses and missed[side] >= misses:
             side = 1 - side
         i = left if side == 0 else right
         t = int(frames_in_gap[i])
-        there = others[t][np.isfinite(others[t]).all(-1)]
         found = crops.detect(t, boxes[t])
-        if found is None or not _fits(found, boxes[t], config.min_iou) or _theirs(found, there, config.gap_taken_iou):
-            found = _painted_find(crops, masks, t, boxes[t], there, config) if masks is not None else None
-            if found is not None and _theirs(found, there, config.gap_taken_iou):
-                found = None
-            painted += found is not None
-        if found is not None:
+        if found is not None and _fits(found, boxes[t], min_iou):
             out[t] = found
             missed[side] = 0
         else:
@@ -149,15 +131,7 @@ def _walk_gap(crops: CropDetector, frames_in_gap: np.ndarray, boxes: np.ndarray,
         else:
             right -= 1
         side = 1 - side
-    return out, painted
-
-
-def _theirs(found, others: np.ndarray, min_iou: float) -> bool:
-    """True where the keypoint box of ``found`` overlaps one of ``others`` (n, 4) by IoU >= min_iou."""
-    if not len(others):
-        return False
-    box = keypoint_boxes(found[0], found[1])
-    return bool((box_iou(others, box[None]) >= min_iou).any())
+    return out
 
 
 def _body_roi(xy, confidence, min_confidence: float = 0.3):
@@ -253,34 +227,27 @@ def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int
     return pose, None
 
 
-def _painted_find(crops: CropDetector, masks: MaskPool, t: int, box, others: np.ndarray, config: RecallConfig):
-    """The person a crop round ``box`` finds in frame t once the people with the boxes in ``others``
-    (n, 4) that touch ``box`` are painted out (their masks from the pool), or None: nobody, a box not
-    over ``box`` (IoU < ``min_iou``), or more than ``paint_max_hidden`` of the sure landmarks on
-    painted pixels."""
-    near = box_overlap(others, box[None]) > 0 if len(others) else np.zeros(0, bool)
+def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, p: int, t: int, box,
+                    config: RecallConfig) -> bool:
+    """Crop round ``box`` in frame t again with the other tracks whose boxes touch it there painted
+    out (their masks from the pool), and give track p the person found. False (track p left alone)
+    where nobody is found, the find's box is not over ``box`` (IoU < ``min_iou``), or more than
+    ``paint_max_hidden`` of its sure landmarks lie on painted pixels."""
+    others, boxes = _others_at(tracks, p, t)
+    near = box_overlap(boxes, box[None]) > 0 if others else np.zeros(0, bool)
     H, W = crops.frames.shape[1:3]
-    hidden = masks.cover(t, others[near], (H, W)) if near.any() else None
+    hidden = masks.cover(t, boxes[near], (H, W)) if near.any() else None
     if hidden is None:
-        return None
+        return False
     found = crops.detect(t, box, hidden)
     if found is None or not _fits(found, box, config.min_iou):
-        return None
+        return False
     xy, conf = found[0], found[1]
     sure = (conf >= 0.5) & np.isfinite(xy).all(-1)
     ij = np.clip(np.round(xy[sure]).astype(int), 0, [W - 1, H - 1])
     if sure.any() and hidden[ij[:, 1], ij[:, 0]].mean() > config.paint_max_hidden:
-        return None
-    return found
-
-
-def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, p: int, t: int, box,
-                    config: RecallConfig) -> bool:
-    """:func:`_painted_find` with the other tracks observed in frame t, the person found given to
-    track p (False: nobody kept, track p left alone)."""
-    _, others = _others_at(tracks, p, t)
-    return _accept(tracks, p, t, _painted_find(crops, masks, t, box, others.reshape(-1, 4), config), box,
-                   config.min_iou)
+        return False
+    return _accept(tracks, p, t, found, box, config.min_iou)
 
 
 def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
@@ -327,37 +294,31 @@ def _fits(found, expected_box, min_iou: float) -> bool:
     return bool(np.isfinite(box).all() and box_iou(box, expected_box) >= min_iou)
 
 
-def _fill_gaps(frames, detection: DetectionConfig, gaps: list, boxes: np.ndarray, tracks: PersonTracks,
-               config: RecallConfig, masks: MaskPool | None) -> tuple[list[dict], int, int]:
+def _fill_gaps(frames, detection: DetectionConfig, gaps: list, boxes: np.ndarray, config: RecallConfig,
+               masks: MaskPool | None) -> tuple[list[dict], int]:
     """:func:`_walk_gap` over every gap, the gaps spread over threads (one model each; mediapipe
-    releases the GIL; each gap is walked by one thread, so results do not depend on the split: the
-    painted crops read the masks the pool held before, not those the threads add).
-    Returns per gap {t: person}, the crops run and the frames painted crops found."""
+    releases the GIL; each gap is walked by one thread, so results do not depend on the split).
+    Returns per gap {t: person} and the crops run."""
     if not gaps:  # no model to load
-        return [], 0, 0
+        return [], 0
     n = min(worker_threads(), max(1, len(gaps) // 2))
     parts = [list(range(i, len(gaps), n)) for i in range(n)]
-    seen = keypoint_boxes(tracks.keypoints, tracks.confidence)  # (P, T, 4)
-    seen[~tracks.observed] = np.nan
-    before = masks.copy() if masks is not None and config.paint_others else None
 
     def run(part):
         with CropDetector(frames, detection, masks) as crops:
-            walks = [_walk_gap(crops, gaps[g][1], boxes[gaps[g][0]], np.delete(seen, gaps[g][0], 0).transpose(1, 0, 2),
-                               config, before) for g in part]
-            return walks, crops.crops_run
+            return [_walk_gap(crops, gaps[g][1], boxes[gaps[g][0]], config.min_iou, config.gap_misses)
+                    for g in part], crops.crops_run
 
     if n == 1:
         results = [run(parts[0])]
     else:
         with ThreadPoolExecutor(n) as pool:
             results = list(pool.map(run, parts))
-    found, painted = [None] * len(gaps), 0
-    for part, (walks, _) in zip(parts, results):
-        for g, (f, k) in zip(part, walks):
+    found = [None] * len(gaps)
+    for part, (part_found, _) in zip(parts, results):
+        for g, f in zip(part, part_found):
             found[g] = f
-            painted += k
-    return found, sum(count for _, count in results), painted
+    return found, sum(count for _, count in results)
 
 
 def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | None = None,
@@ -375,7 +336,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     tracks : PersonTracks with more observed frames
     stats : {"crops": crops run (landmark runs on followed ROIs included), "recovered_gaps": frames filled
         inside gaps, "extended": frames added at ends, "followed": of those, frames found by following,
-        "painted": frames (in gaps or past ends) found on crops with the other people painted out, "merged": tracks
+        "painted": of those, frames found on crops with the other people painted out, "merged": tracks
         joined to the one followed into their start (or, backwards, their end)}
     """
     config = config or RecallConfig()
@@ -388,7 +349,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     T, W = tracks.observed.shape[1], frames.shape[2]  # frames: (T, H, W, 3)
     boxes = predicted_boxes(tracks)
     gaps = _gaps(tracks, boxes)
-    found, stats["crops"], stats["painted"] = _fill_gaps(frames, detection, gaps, boxes, tracks, config, masks)
+    found, stats["crops"] = _fill_gaps(frames, detection, gaps, boxes, config, masks)
     for (p, _), people in zip(gaps, found):  # each gap frame is its own (p, t): order-free
         for t, person in people.items():
             stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
