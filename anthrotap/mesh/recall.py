@@ -234,20 +234,22 @@ def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, 
     where nobody is found, the find's box is not over ``box`` (IoU < ``min_iou``), or more than
     ``paint_max_hidden`` of its sure landmarks lie on painted pixels."""
     others, boxes = _others_at(tracks, p, t)
-    near = box_overlap(boxes, box[None]) > 0 if others else np.zeros(0, bool)
+    if not others:
+        return False
+    near = box_overlap(boxes, box[None]) > 0
     H, W = crops.frames.shape[1:3]
     hidden = masks.cover(t, boxes[near], (H, W)) if near.any() else None
     if hidden is None:
         return False
     found = crops.detect(t, box, hidden)
-    if found is None or not _fits(found, box, config.min_iou):
+    if found is None:
         return False
     xy, conf = found[0], found[1]
     sure = (conf >= 0.5) & np.isfinite(xy).all(-1)
     ij = np.clip(np.round(xy[sure]).astype(int), 0, [W - 1, H - 1])
     if sure.any() and hidden[ij[:, 1], ij[:, 0]].mean() > config.paint_max_hidden:
         return False
-    return _accept(tracks, p, t, found, box, config.min_iou)
+    return _accept(tracks, p, t, found, box, config.min_iou)  # _accept checks the box (IoU >= min_iou)
 
 
 def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
@@ -373,25 +375,22 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                     if not 0 <= t < T or not np.isfinite(box).all():
                         break
                     q, since = None, run[1][0] if run else t  # since: the stretch's first followed frame
-                    if _taken(tracks, p, t, box, config.min_iou):
-                        q = _met(tracks, p, t, step, box, config.min_iou, since) if pose is not None else None
-                        if q is None and not (pose is None and paint
-                                              and _accept_painted(crops, masks, tracks, p, t, box, config)):
+                    taken = _taken(tracks, p, t, box, config.min_iou)  # another track has a detection there
+                    if taken and pose is not None:
+                        q = _met(tracks, p, t, step, box, config.min_iou, since)
+                        if q is None:
                             break
-                        if q is None:  # the person behind, found with the one in front painted out
-                            stats["extended"] += 1
-                            stats["painted"] += 1
-                            continue
-                    elif pose is None and _accept(tracks, p, t, crops.detect(t, box), box, config.min_iou):
+                    elif pose is None and not taken and _accept(tracks, p, t, crops.detect(t, box), box,
+                                                                config.min_iou):
                         stats["extended"] += 1
                         continue
                     elif pose is None and paint and _accept_painted(crops, masks, tracks, p, t, box, config):
-                        stats["extended"] += 1
+                        stats["extended"] += 1  # the person behind, found with the one in front painted out
                         stats["painted"] += 1
                         continue
-                    elif not followable or (pose is None and (_near_someone(tracks, p, t_edge, box)
-                                                              or box[0] < 1 or box[2] > W - 2)):
-                        break  # beside someone, or leaving the frame: not followed
+                    elif taken or not followable or (pose is None and (_near_someone(tracks, p, t_edge, box)
+                                                                       or box[0] < 1 or box[2] > W - 2)):
+                        break  # taken, beside someone, or leaving the frame: not followed
                     else:
                         pose, q = _follow(crops, tracks, p, t, step, side, pose, config, since)
                     if q is not None:  # followed into where another track begins: one person
