@@ -388,3 +388,30 @@ def test_a_track_no_body_explains_is_told_apart_from_people(body, keypoint_model
     assert not unexplained_tracks(fit, observed, None).any()
     # only observed frames count: a track observed nowhere has no residual and is not named
     assert unexplained_tracks(fit, np.zeros_like(observed), 0.05).tolist() == [False, False, False]
+
+
+def test_the_image_outweighs_world_landmarks_that_disagree(body, keypoint_model):
+    """Exact 2D keypoints of a rendered person with world landmarks as far off as BlazePose's are on
+    renders (hips within a few cm, limbs 8-38 cm off; here a median 14 cm: docs/mesh_recovery.md,
+    '2026-12-22, world landmarks'): the
+    fit at the default ``weight_3d`` lands on the body in the image, and closer than at the old
+    weight 0.3, where the world landmarks pulled the limbs (and so the projected vertices) off."""
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=12, width=320, height=180, seed=4), body)
+    k3 = keypoint_model.from_vertices(scene.vertices[0])[None]
+    k2, _ = project(k3, scene.intrinsics)
+    hips = [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]
+    world = k3 - k3[:, :, hips].mean(2, keepdims=True)
+    # off by a length that grows with the distance from the hips: 0.15 of it, per axis, per frame
+    reach = np.linalg.norm(world, axis=-1, keepdims=True)
+    world = world + np.random.default_rng(1).normal(0, 0.15, world.shape).astype(np.float32) * reach
+    conf = np.ones(k2.shape[:3], np.float32)
+    ones = np.ones((1, 12), bool)
+
+    def vertex_error(config):
+        fit = fit_people(k2, conf, world, ones, ones, scene.intrinsics, body, config)
+        verts = body.posed_vertices(fit.body_pose[0], fit.phenotype[:1], fit.global_orient[0], fit.transl[0])
+        e = np.linalg.norm(project(verts, scene.intrinsics)[0] - project(scene.vertices[0], scene.intrinsics)[0], axis=-1)
+        return float(np.median(e)) * 256 / 320  # px at the 256 scale
+
+    default, old = vertex_error(FitConfig()), vertex_error(FitConfig(weight_3d=0.3))
+    assert default < 1.2 and default < 0.85 * old, (default, old)  # measured 0.71 against 0.91 px

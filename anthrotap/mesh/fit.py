@@ -68,7 +68,13 @@ class FitConfig(BaseModel):
     learning_rate: float = Field(0.04, gt=0)
     huber_2d: float = Field(2.0, gt=0, description="Huber threshold, per cent of box height")
     huber_3d_cm: float = Field(4.0, gt=0)
-    weight_3d: float = Field(0.3, ge=0)
+    weight_3d: float = Field(
+        0.03, ge=0, description="weight of the world-landmark term (per cm, Huber huber_3d_cm) against the 2D term. "
+        "BlazePose's world landmarks are a few cm off at the hips but 8-38 cm at the limbs on renders, so a heavy "
+        "term pulls the limbs, and the vertices, off the body in the image. Against 0.3 (the default before "
+        "2026-12-22): real four cameras 0.643 over 4,588 labels -> 0.653 over 5,329; renders delta_avg up on 11 of "
+        "12 scene rows, mean 0.710 -> 0.737 (docs/mesh_recovery.md, '2026-12-22, world landmarks')",
+        examples=[0.3, 0.0])
     weight_pose_prior: float = Field(0.5, ge=0)
     weight_shape_prior: float = Field(2.0, ge=0)
     weight_smooth_transl: float = Field(2.0, ge=0, description="per cm^2 of second difference")
