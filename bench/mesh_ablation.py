@@ -6,15 +6,23 @@
   scale, and the seconds of mesh recovery after detection.
 - ``tiles``: small tiles searched every n-th frame; prints the share of scene person-frames
   meshed, identity figures and the seconds of the whole stage (silhouettes off).
+- ``exact-inputs``: the stage's own detections fitted with the fitted landmarks replaced, in turn,
+  by the truth (the regressor's keypoints of the rendered body: projected for 2D, hip-centred for
+  the world landmarks); prints the vertex error at 256 (median, share under 4 px, 90th
+  percentile) per ``--weights-3d``: how much of the error is BlazePose's 2D, its world
+  landmarks, or the fit itself.
 
     .venv/bin/python bench/mesh_ablation.py silhouettes --fps 10 --scenes "1p" "2p crossing" --weights 5
     .venv/bin/python bench/mesh_ablation.py tiles --fps 10 --scenes "crowd 6 small" --every 4 8 12
+    .venv/bin/python bench/mesh_ablation.py exact-inputs --fps 30 --scenes "1p" --weights-3d 0.3 0.03 --style person
 """
 
 import argparse
 import sys
 import time
 from pathlib import Path
+
+import copy
 
 import numpy as np
 
@@ -26,13 +34,23 @@ from anthrotap.camera import project  # noqa: E402
 from anthrotap.mesh import MeshRecoveryConfig, recover_meshes  # noqa: E402
 from anthrotap.mesh.detect import detect_people  # noqa: E402
 from anthrotap.mesh.keypoints import KeypointModel  # noqa: E402
+from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT  # noqa: E402
+from anthrotap.mesh.silhouette import mask_pool  # noqa: E402
 from anthrotap.synth import SceneConfig, generate_scene, render_scene  # noqa: E402
 from anthrotap.synth.evaluate import align_people, identity_figures  # noqa: E402
 
 
-def _scene(body, name, fps, frames):
+def _scene(body, name, fps, frames, style="person"):
     scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **SCENES[name]), body)
-    return scene, render_scene(scene, body.rest_vertices, style="person")
+    return scene, render_scene(scene, body.rest_vertices, style=style)
+
+
+def _vertex_error_256(meshes, scene) -> np.ndarray:
+    """Every matched vertex's 2D distance from the renderer's body, px at the 256 scale."""
+    verts, tracked, matches = align_people(meshes.vertices, meshes.tracked, scene)
+    return np.concatenate([np.linalg.norm(project(verts[c, tracked[c]], scene.intrinsics)[0]
+                                          - project(scene.vertices[c, tracked[c]], scene.intrinsics)[0], axis=-1).ravel()
+                           for _, c in matches]) * 256 / max(scene.config.width, scene.config.height)
 
 
 def silhouettes(body, names, fps, frames, weights, sides=()):
@@ -48,10 +66,7 @@ def silhouettes(body, names, fps, frames, weights, sides=()):
             shared = None if "own detections" in label else det
             m = recover_meshes(video, fps, MeshRecoveryConfig(**settings), scene.intrinsics, body, detections=shared)
             seconds = time.perf_counter() - t0
-            verts, tracked, matches = align_people(m.vertices, m.tracked, scene)
-            e = np.concatenate([np.linalg.norm(project(verts[c, tracked[c]], scene.intrinsics)[0]
-                                               - project(scene.vertices[c, tracked[c]], scene.intrinsics)[0], axis=-1).ravel()
-                                for _, c in matches]) * 256 / max(scene.config.width, scene.config.height)
+            e = _vertex_error_256(m, scene)
             print(f"{name} {fps:g} fps, silhouettes {label}: vertex error @256 median {np.median(e):.2f}, "
                   f"share < 4 px {np.mean(e < 4):.3f}, masks {m.stats['silhouette_frames']}, {seconds:.1f} s", flush=True)
 
@@ -70,9 +85,52 @@ def tiles(body, names, fps, frames, every):
                   f"{f['identity_switches']}, tracks per person {f['tracks_per_person']}, {seconds:.1f} s", flush=True)
 
 
+def _with_truth(det, scene, km, two_d: bool, world: bool):
+    """``det`` with each detection's fitted landmarks replaced by the true keypoints of the scene
+    person whose hip centre is within a third of a height of its own (others left as found)."""
+    P, T = scene.vertices.shape[:2]
+    k3 = np.stack([km.from_vertices(scene.vertices[p]) for p in range(P)])  # (P, T, K, 3)
+    k2 = project(k3.reshape(-1, 3), scene.intrinsics)[0].reshape(P, T, -1, 2)
+    hip_centred = k3 - k3[:, :, [11, 12]].mean(2, keepdims=True)
+    out = copy.copy(det)
+    out.keypoints, out.world = det.keypoints.copy(), det.world.copy()
+    for t in range(T):
+        for m in range(det.count[t]):
+            dist = np.linalg.norm(k2[:, t, [11, 12]].mean(1) - np.nanmean(det.keypoints[t, m, [23, 24]], 0), axis=-1)
+            p = int(np.argmin(dist))
+            if dist[p] > np.ptp(k2[p, t, :, 1]) / 3:
+                continue
+            if two_d:
+                out.keypoints[t, m, BLAZEPOSE_TO_FIT] = k2[p, t]
+            if world:
+                out.world[t, m, BLAZEPOSE_TO_FIT] = hip_centred[p, t]
+    return out
+
+
+def exact_inputs(body, names, fps, frames, weights_3d, style):
+    km = KeypointModel(body)
+    for name in names:
+        scene, video = _scene(body, name, fps, frames, style)
+        config = MeshRecoveryConfig()
+        masks = mask_pool(config.silhouette)
+        det = detect_people(video, fps, config.detection, masks)
+        det.masks = masks
+        variants = {"BlazePose 2D + world (the stage)": det,
+                    "exact 2D + exact world": _with_truth(det, scene, km, True, True),
+                    "exact 2D, BlazePose world": _with_truth(det, scene, km, True, False),
+                    "BlazePose 2D, exact world": _with_truth(det, scene, km, False, True)}
+        for w in weights_3d:
+            for label, d in variants.items():
+                m = recover_meshes(video, fps, MeshRecoveryConfig(fitting={"weight_3d": w}), scene.intrinsics, body,
+                                   detections=d)
+                e = _vertex_error_256(m, scene)
+                print(f"{name} {fps:g} fps, {style}, weight_3d {w:g}, {label}: vertex error @256 median "
+                      f"{np.median(e):.2f}, share < 4 px {np.mean(e < 4):.3f}, p90 {np.percentile(e, 90):.2f}", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("what", choices=["silhouettes", "tiles"])
+    parser.add_argument("what", choices=["silhouettes", "tiles", "exact-inputs"])
     parser.add_argument("--fps", type=float, default=10.0)
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--scenes", nargs="+", default=["1p"], choices=list(SCENES))
@@ -80,12 +138,16 @@ def main():
     parser.add_argument("--every", type=int, nargs="+", default=[4, 8, 12])
     parser.add_argument("--sides", type=int, nargs="*", default=[], help="silhouettes: also the whole stage with "
                         "masks kept at these sides (its own detection runs keep them)")
+    parser.add_argument("--weights-3d", type=float, nargs="+", default=[0.03], help="exact-inputs: FitConfig.weight_3d values")
+    parser.add_argument("--style", default="person", choices=["person", "face"], help="exact-inputs: render style")
     args = parser.parse_args()
     body = load_body_model()
     if args.what == "silhouettes":
         silhouettes(body, args.scenes, args.fps, args.frames, args.weights, args.sides)
-    else:
+    elif args.what == "tiles":
         tiles(body, args.scenes, args.fps, args.frames, args.every)
+    else:
+        exact_inputs(body, args.scenes, args.fps, args.frames, args.weights_3d, args.style)
 
 
 if __name__ == "__main__":
