@@ -393,9 +393,9 @@ def test_a_track_no_body_explains_is_told_apart_from_people(body, keypoint_model
 def test_the_image_outweighs_world_landmarks_that_disagree(body, keypoint_model):
     """Exact 2D keypoints of a rendered person with world landmarks as far off as BlazePose's are on
     renders (hips within a few cm, limbs 8-38 cm off; here a median 14 cm: docs/mesh_recovery.md,
-    '2026-12-22, world landmarks'): the
-    fit at the default ``weight_3d`` lands on the body in the image, and closer than at the old
-    weight 0.3, where the world landmarks pulled the limbs (and so the projected vertices) off."""
+    '2026-12-22, world landmarks'): the fit at the default ``weight_3d`` lands on the body in the
+    image, and closer than at the old weight 0.3, where the world landmarks pulled the limbs (and
+    so the projected vertices) off."""
     scene = generate_scene(SceneConfig(n_people=1, n_frames=12, width=320, height=180, seed=4), body)
     k3 = keypoint_model.from_vertices(scene.vertices[0])[None]
     k2, _ = project(k3, scene.intrinsics)
