@@ -11,13 +11,21 @@
   the world landmarks); prints the vertex error at 256 (median, share under 4 px, 90th
   percentile) per ``--weights-3d``: how much of the error is BlazePose's 2D, its world
   landmarks, or the fit itself.
+- ``identity-steps``: the stage's steps one by one (tracking, crop re-runs, re-linking) on the
+  default detections; every observation is named by the scene person whose projected regressor
+  keypoints its landmarks lie nearest (mean distance under 0.15 of that person's height, else
+  unnamed); prints per step the person changes along the tracks (consecutive named
+  observations of one track naming different people) and, with ``--strings``, each track's
+  frames (a digit: the person; ``?``: unnamed; ``-``: bridged; ``.``: not in the track).
 
     .venv/bin/python bench/mesh_ablation.py silhouettes --fps 10 --scenes "1p" "2p crossing" --weights 5
     .venv/bin/python bench/mesh_ablation.py tiles --fps 10 --scenes "crowd 6 small" --every 4 8 12
     .venv/bin/python bench/mesh_ablation.py exact-inputs --fps 30 --scenes "1p" --weights-3d 0.3 0.03 --style person
+    .venv/bin/python bench/mesh_ablation.py identity-steps --fps 10 --scenes "crowd 6 line-up" --strings
 """
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -35,7 +43,10 @@ from anthrotap.mesh import MeshRecoveryConfig, recover_meshes  # noqa: E402
 from anthrotap.mesh.detect import detect_people  # noqa: E402
 from anthrotap.mesh.keypoints import KeypointModel  # noqa: E402
 from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT  # noqa: E402
+from anthrotap.mesh.recall import recover_missed  # noqa: E402
+from anthrotap.mesh.reid import relink_tracks  # noqa: E402
 from anthrotap.mesh.silhouette import mask_pool  # noqa: E402
+from anthrotap.mesh.track import drop_short_tracks, drop_stray_ends, track_people  # noqa: E402
 from anthrotap.synth import SceneConfig, generate_scene, render_scene  # noqa: E402
 from anthrotap.synth.evaluate import align_people, identity_figures  # noqa: E402
 
@@ -128,9 +139,65 @@ def exact_inputs(body, names, fps, frames, weights_3d, style):
                       f"{np.median(e):.2f}, share < 4 px {np.mean(e < 4):.3f}, p90 {np.percentile(e, 90):.2f}", flush=True)
 
 
+def _person_names(tracks, scene, km, max_share: float = 0.15) -> list[str]:
+    """Per track, a string over frames: the scene person its landmarks name, ``?``, ``-`` or ``.``
+    (``identity-steps`` in the module docstring)."""
+    P, T = scene.vertices.shape[:2]
+    truth = np.stack([project(km.from_vertices(scene.vertices[:, t]), scene.intrinsics)[0] for t in range(T)], 1)
+    height = np.ptp(truth[..., 1], axis=-1)  # (P, T)
+    out = []
+    for p in range(tracks.n_people):
+        chars = []
+        for t in range(T):
+            if not tracks.observed[p, t]:
+                chars.append("-" if tracks.bridged[p, t] else ".")
+                continue
+            xy, ok = tracks.keypoints[p, t][BLAZEPOSE_TO_FIT], tracks.confidence[p, t][BLAZEPOSE_TO_FIT] >= 0.5
+            if ok.sum() < 3:
+                chars.append("?")
+                continue
+            d = np.linalg.norm(xy[ok][None] - truth[:, t][:, ok], axis=-1).mean(-1) / np.maximum(height[:, t], 1.0)
+            g = int(np.argmin(d))
+            chars.append(str(g) if d[g] < max_share else "?")
+        out.append("".join(chars))
+    return out
+
+
+def _person_changes(names: list[str]) -> int:
+    changes = 0
+    for s in names:
+        seq = [c for c in s if c.isdigit()]
+        changes += sum(a != b for a, b in zip(seq[:-1], seq[1:]))
+    return changes
+
+
+def identity_steps(body, names, fps, frames, strings: bool, settings: dict):
+    km = KeypointModel(body)
+    config = MeshRecoveryConfig(**settings)
+    for name in names:
+        scene, video = _scene(body, name, fps, frames)
+        masks = mask_pool(config.silhouette)
+        det = detect_people(video, fps, config.detection, masks)
+        tracks = track_people(det, config.tracking.model_copy(update={"min_track_frames": 2}))
+        tracks, _ = drop_stray_ends(tracks, config.tracking.stray_growth, max_gap=config.tracking.max_gap)
+        steps = {"tracking": tracks}
+        tracks, _ = recover_missed(video, tracks, config.detection, config.recall, masks)
+        steps["crop re-runs"] = tracks
+        tracks, _ = relink_tracks(video, tracks, config.reid, config.recall.max_gap)
+        steps["re-linking"] = drop_short_tracks(tracks, config.tracking.min_track_frames, config.tracking.min_height_px)
+        named = {step: _person_names(tr, scene, km) for step, tr in steps.items()}
+        print(f"{name} {fps:g} fps: person changes along tracks "
+              + ", ".join(f"{step} {_person_changes(n)} ({len(n)} tracks)" for step, n in named.items()), flush=True)
+        if strings:
+            for step, n in named.items():
+                print(f"  {step}:")
+                for line in n:
+                    print(f"    {line}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("what", choices=["silhouettes", "tiles", "exact-inputs"])
+    parser.add_argument("what", choices=["silhouettes", "tiles", "exact-inputs", "identity-steps"])
     parser.add_argument("--fps", type=float, default=10.0)
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--scenes", nargs="+", default=["1p"], choices=list(SCENES))
@@ -140,14 +207,19 @@ def main():
                         "masks kept at these sides (its own detection runs keep them)")
     parser.add_argument("--weights-3d", type=float, nargs="+", default=[0.03], help="exact-inputs: FitConfig.weight_3d values")
     parser.add_argument("--style", default="person", choices=["person", "face"], help="exact-inputs: render style")
+    parser.add_argument("--strings", action="store_true", help="identity-steps: print each track's frames")
+    parser.add_argument("--mesh-settings", type=json.loads, default={}, help="identity-steps: MeshRecoveryConfig "
+                        "fields (JSON), e.g. '{\"recall\": {\"duplicate_distance\": null}}'")
     args = parser.parse_args()
     body = load_body_model()
     if args.what == "silhouettes":
         silhouettes(body, args.scenes, args.fps, args.frames, args.weights, args.sides)
     elif args.what == "tiles":
         tiles(body, args.scenes, args.fps, args.frames, args.every)
-    else:
+    elif args.what == "exact-inputs":
         exact_inputs(body, args.scenes, args.fps, args.frames, args.weights_3d, args.style)
+    else:
+        identity_steps(body, args.scenes, args.fps, args.frames, args.strings, args.mesh_settings)
 
 
 if __name__ == "__main__":

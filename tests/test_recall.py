@@ -96,3 +96,61 @@ def test_the_person_behind_is_found_once_the_one_in_front_is_painted_out(crossin
         own = seen_on[p][off.observed[p]]  # whom the track was on before
         person = np.bincount(own[own >= 0]).argmax()
         assert seen_on[p, t] == person, (p, t)
+
+
+@pytest.fixture(scope="module")
+def leave_and_return(body):
+    """The benchmark's "2p leave+return" scene (30 fps, 60 frames): two people who cross, one
+    leaving the frame and coming back; tracked as the stage does before the crop re-runs, and
+    each scene person's projected regressor keypoints (FIT_NAMES order), (S, T, K, 2)."""
+    from anthrotap.mesh.keypoints import KeypointModel
+
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=60, fps=30, seed=9, leave_and_return=True,
+                                       depth_range_m=(4.0, 6.0)), body)
+    video = render_scene(scene, body.rest_vertices, style="person")
+    masks = mask_pool()
+    tracks = track_people(detect_people(video, 30.0, DetectionConfig(), masks), TrackingConfig(min_track_frames=2))
+    tracks, _ = drop_stray_ends(tracks)
+    K = scene.intrinsics
+    km = KeypointModel(body)
+    truth = np.stack([pinhole(km.from_vertices(scene.vertices[:, t]).astype(np.float64), K.fx, K.fy, K.cx, K.cy)
+                      for t in range(scene.vertices.shape[1])], 1)
+    return video, tracks, masks, truth
+
+
+def _named(tracks, truth, max_share: float = 0.15):
+    """(P_tracks, T) the scene person whose keypoints the track's sure landmarks (confidence >= 0.5)
+    lie nearest, mean distance under ``max_share`` of that person's height; -1 where none or not
+    observed."""
+    from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT
+
+    height = np.ptp(truth[..., 1], axis=-1)  # (S, T)
+    out = np.full(tracks.observed.shape, -1)
+    for p, t in zip(*np.nonzero(tracks.observed)):
+        xy, ok = tracks.keypoints[p, t][BLAZEPOSE_TO_FIT], tracks.confidence[p, t][BLAZEPOSE_TO_FIT] >= 0.5
+        if ok.sum() < 3:
+            continue
+        d = np.linalg.norm(xy[ok][None] - truth[:, t][:, ok], axis=-1).mean(-1) / height[:, t]
+        out[p, t] = int(np.argmin(d)) if d.min() < max_share else -1
+    return out
+
+
+def test_a_crop_does_not_take_someone_another_track_holds_in_that_frame(leave_and_return):
+    """Where two people cross, a gap's interpolated box (or the box past a track end) overlaps the
+    other person, and the crop there finds that person again, who already has a track in the frame:
+    the track then holds both people by turns. Such finds are refused; the crops still fill frames."""
+    video, tracks, masks, truth = leave_and_return
+
+    def taken_twice(out):
+        named = _named(out, truth)
+        added = out.observed & ~tracks.observed
+        return sum(int(((named[:, t] == named[p, t]) & out.observed[:, t]).sum() > 1)
+                   for p, t in zip(*np.nonzero(added)) if named[p, t] >= 0), int(added.sum())
+
+    before, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(duplicate_distance=None), masks)
+    after, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(), masks)
+    twice_before, added_before = taken_twice(before)
+    twice_after, added_after = taken_twice(after)
+    assert twice_before >= 3  # the rule before: the other person found again
+    assert twice_after == 0
+    assert added_after >= added_before - twice_before - 2

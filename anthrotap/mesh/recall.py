@@ -23,6 +23,11 @@ one in front, whose track has them), the crop is run again with the other people
 segmentation masks (from the detection runs' pool) inpainted away (``paint_others``), so the
 landmark model sees what is left of the person behind; a find with most of its sure landmarks
 on the painted pixels is refused.
+
+Every crop's find is also refused where it is someone another track already holds in that frame
+(its landmarks within ``duplicate_distance`` of that track's, as the tracker merges duplicates):
+an interpolated box inside a gap, or a box past an end, may overlap the other person where two
+people cross, and the crop then finds the other person again.
 """
 
 from concurrent.futures import ThreadPoolExecutor
@@ -34,7 +39,7 @@ from .._process import worker_threads
 from .boxes import box_iou, box_overlap, keypoint_boxes
 from .detect import CropDetector, DetectionConfig, MaskPool
 from .landmarks import BLAZEPOSE_NAMES
-from .track import PersonTracks, bridged_frames, predicted_boxes
+from .track import PersonTracks, _pair_cost, bridged_frames, predicted_boxes
 
 __all__ = ["RecallConfig", "recover_missed"]
 
@@ -74,18 +79,41 @@ class RecallConfig(BaseModel):
         "where a track end meets another track (boxes touching) and the crop there finds nobody new, crop again "
         "with the other people's segmentation masks painted out: finds the person behind in a crossing "
         "(needs the mask pool; docs/mesh_recovery.md, '2026-12-22, night')"))
+    duplicate_distance: float | None = Field(0.15, ge=0, description=(
+        "refuse a crop's find whose landmarks lie within this many box diagonals (mean distance, as the tracker's "
+        "duplicate_distance) of another track's observation in the frame: the other person found again where "
+        "two people cross (docs/mesh_recovery.md, '2026-12-23'); None: no such check (the rule before)"))
     paint_max_hidden: float = Field(0.5, ge=0, le=1, description=(
         "a person found on a painted crop is kept only if at most this share of their sure landmarks (confidence "
         ">= 0.5) lie on the painted pixels (more: landmarks guessed where the person in front was)"))
 
 
-def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: float) -> bool:
+def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: float,
+            duplicate_distance: float | None = None) -> bool:
     if found is None or not _fits(found, expected_box, min_iou):
+        return False
+    if duplicate_distance is not None and _held_by_other(tracks, p, t, found, duplicate_distance):
         return False
     xy, conf, world = found
     tracks.keypoints[p, t], tracks.confidence[p, t], tracks.world[p, t] = xy, conf, world
     tracks.observed[p, t] = True
     return True
+
+
+def _held_by_other(tracks: PersonTracks, p: int, t: int, found, distance: float, min_confidence: float = 0.3) -> bool:
+    """True where ``found`` (xy (33, 2), confidence (33,), world) lies within ``distance`` (mean
+    landmark distance over the other's box diagonal, either labelling) of a track other than p
+    observed in frame t: the same person as that track's observation."""
+    others, boxes = _others_at(tracks, p, t)
+    if not others:
+        return False
+    xy, conf = np.asarray(found[0], np.float64), np.asarray(found[1])
+    box = keypoint_boxes(xy, conf, min_confidence)
+    ok = (conf >= min_confidence) & np.isfinite(xy).all(-1)
+    kp_o = tracks.keypoints[others, t].astype(np.float64)
+    ok_o = (tracks.confidence[others, t] >= min_confidence) & np.isfinite(kp_o).all(-1)
+    cost = _pair_cost(kp_o, ok_o, boxes, xy[None], ok[None], box[None], 0.0)[:, 0]
+    return bool((cost < distance).any())
 
 
 def _others_at(tracks: PersonTracks, p: int, t: int) -> tuple[list[int], np.ndarray]:
@@ -249,7 +277,7 @@ def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, 
     ij = np.clip(np.round(xy[sure]).astype(int), 0, [W - 1, H - 1])
     if sure.any() and hidden[ij[:, 1], ij[:, 0]].mean() > config.paint_max_hidden:
         return False
-    return _accept(tracks, p, t, found, box, config.min_iou)  # _accept checks the box (IoU >= min_iou)
+    return _accept(tracks, p, t, found, box, config.min_iou, config.duplicate_distance)  # checks the box too
 
 
 def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
@@ -352,9 +380,13 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     boxes = predicted_boxes(tracks)
     gaps = _gaps(tracks, boxes)
     found, stats["crops"] = _fill_gaps(frames, detection, gaps, boxes, config, masks)
-    for (p, _), people in zip(gaps, found):  # each gap frame is its own (p, t): order-free
+    # each gap frame is its own (p, t), judged against the tracks as they came in: order-free
+    held = [{t for t, person in people.items() if config.duplicate_distance is not None
+             and _held_by_other(tracks, p, t, person, config.duplicate_distance)} for (p, _), people in zip(gaps, found)]
+    for (p, _), people, refused in zip(gaps, found, held):
         for t, person in people.items():
-            stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
+            if t not in refused:
+                stats["recovered_gaps"] += _accept(tracks, p, t, person, boxes[p, t], config.min_iou)
     with CropDetector(frames, detection, masks) as crops:  # extending a track end goes frame by frame
         follow = config.follow_turns > 0 and crops.can_follow
         paint = config.paint_others and masks is not None
@@ -381,7 +413,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                         if q is None:
                             break
                     elif pose is None and not taken and _accept(tracks, p, t, crops.detect(t, box), box,
-                                                                config.min_iou):
+                                                                config.min_iou, config.duplicate_distance):
                         stats["extended"] += 1
                         continue
                     elif pose is None and paint and _accept_painted(crops, masks, tracks, p, t, box, config):
