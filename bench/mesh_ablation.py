@@ -51,8 +51,14 @@ from anthrotap.synth import SceneConfig, generate_scene, render_scene  # noqa: E
 from anthrotap.synth.evaluate import align_people, identity_figures  # noqa: E402
 
 
+#: added to every scene's seed (``--seed-offset``; bench/mesh_recovery.py's ``--seed-offsets``)
+SEED_OFFSET = 0
+
+
 def _scene(body, name, fps, frames, style="person"):
-    scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **SCENES[name]), body)
+    kw = dict(SCENES[name])
+    kw["seed"] += SEED_OFFSET
+    scene = generate_scene(SceneConfig(n_frames=frames, fps=fps, **kw), body)
     return scene, render_scene(scene, body.rest_vertices, style=style)
 
 
@@ -210,7 +216,10 @@ def main():
     parser.add_argument("--strings", action="store_true", help="identity-steps: print each track's frames")
     parser.add_argument("--mesh-settings", type=json.loads, default={}, help="identity-steps: MeshRecoveryConfig "
                         "fields (JSON), e.g. '{\"recall\": {\"duplicate_distance\": null}}'")
+    parser.add_argument("--seed-offset", type=int, default=0, help="added to every scene's seed")
     args = parser.parse_args()
+    global SEED_OFFSET
+    SEED_OFFSET = args.seed_offset
     body = load_body_model()
     if args.what == "silhouettes":
         silhouettes(body, args.scenes, args.fps, args.frames, args.weights, args.sides)
