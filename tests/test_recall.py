@@ -147,10 +147,12 @@ def test_a_crop_does_not_take_someone_another_track_holds_in_that_frame(leave_an
         return sum(int(((named[:, t] == named[p, t]) & out.observed[:, t]).sum() > 1)
                    for p, t in zip(*np.nonzero(added)) if named[p, t] >= 0), int(added.sum())
 
-    before, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(duplicate_distance=None), masks)
-    after, _ = recover_missed(video, tracks, DetectionConfig(), RecallConfig(), masks)
+    before, stats_before = recover_missed(video, tracks, DetectionConfig(), RecallConfig(duplicate_distance=None),
+                                          masks)
+    after, stats = recover_missed(video, tracks, DetectionConfig(), RecallConfig(), masks)
     twice_before, added_before = taken_twice(before)
     twice_after, added_after = taken_twice(after)
     assert twice_before >= 3  # the rule before: the other person found again
     assert twice_after == 0
     assert added_after >= added_before - twice_before - 2
+    assert stats_before["held_by_others"] == 0 and stats["held_by_others"] >= twice_before

@@ -89,10 +89,15 @@ class RecallConfig(BaseModel):
 
 
 def _accept(tracks: PersonTracks, p: int, t: int, found, expected_box, min_iou: float,
-            duplicate_distance: float | None = None) -> bool:
+            duplicate_distance: float | None = None, stats: dict | None = None) -> bool:
+    """Give track p the person ``found`` in frame t where their box overlaps ``expected_box`` and
+    (``duplicate_distance`` not None) no other track holds them there (counted in
+    ``stats["held_by_others"]``)."""
     if found is None or not _fits(found, expected_box, min_iou):
         return False
     if duplicate_distance is not None and _held_by_other(tracks, p, t, found, duplicate_distance):
+        if stats is not None:
+            stats["held_by_others"] += 1
         return False
     xy, conf, world = found
     tracks.keypoints[p, t], tracks.confidence[p, t], tracks.world[p, t] = xy, conf, world
@@ -256,7 +261,7 @@ def _follow(crops: CropDetector, tracks: PersonTracks, p: int, t: int, step: int
 
 
 def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, p: int, t: int, box,
-                    config: RecallConfig) -> bool:
+                    config: RecallConfig, stats: dict | None = None) -> bool:
     """Crop round ``box`` in frame t again with the other tracks whose boxes touch it there painted
     out (their masks from the pool), and give track p the person found. False (track p left alone)
     where nobody is found, the find's box is not over ``box`` (IoU < ``min_iou``), or more than
@@ -277,7 +282,7 @@ def _accept_painted(crops: CropDetector, masks: MaskPool, tracks: PersonTracks, 
     ij = np.clip(np.round(xy[sure]).astype(int), 0, [W - 1, H - 1])
     if sure.any() and hidden[ij[:, 1], ij[:, 0]].mean() > config.paint_max_hidden:
         return False
-    return _accept(tracks, p, t, found, box, config.min_iou, config.duplicate_distance)  # checks the box too
+    return _accept(tracks, p, t, found, box, config.min_iou, config.duplicate_distance, stats)  # checks the box too
 
 
 def _near_someone(tracks: PersonTracks, p: int, t: int, box) -> bool:
@@ -366,14 +371,16 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     tracks : PersonTracks with more observed frames
     stats : {"crops": crops run (landmark runs on followed ROIs included), "recovered_gaps": frames filled
         inside gaps, "extended": frames added at ends, "followed": of those, frames found by following,
-        "painted": of those, frames found on crops with the other people painted out, "merged": tracks
+        "painted": of those, frames found on crops with the other people painted out, "held_by_others": finds
+        refused because another track holds that person in the frame (``duplicate_distance``), "merged": tracks
         joined to the one followed into their start (or, backwards, their end)}
     """
     config = config or RecallConfig()
     detection = detection or DetectionConfig()
     tracks = PersonTracks(tracks.keypoints.copy(), tracks.confidence.copy(), tracks.world.copy(),
                           tracks.observed.copy(), tracks.bridged.copy())
-    stats = {"crops": 0, "recovered_gaps": 0, "extended": 0, "followed": 0, "painted": 0, "merged": 0}
+    stats = {"crops": 0, "recovered_gaps": 0, "extended": 0, "followed": 0, "painted": 0, "held_by_others": 0,
+             "merged": 0}
     if not config.enabled or tracks.n_people == 0:
         return tracks, stats
     T, W = tracks.observed.shape[1], frames.shape[2]  # frames: (T, H, W, 3)
@@ -383,6 +390,7 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
     # each gap frame is its own (p, t), judged against the tracks as they came in: order-free
     held = [{t for t, person in people.items() if config.duplicate_distance is not None
              and _held_by_other(tracks, p, t, person, config.duplicate_distance)} for (p, _), people in zip(gaps, found)]
+    stats["held_by_others"] = sum(len(refused) for refused in held)
     for (p, _), people, refused in zip(gaps, found, held):
         for t, person in people.items():
             if t not in refused:
@@ -413,10 +421,10 @@ def recover_missed(frames, tracks: PersonTracks, detection: DetectionConfig | No
                         if q is None:
                             break
                     elif pose is None and not taken and _accept(tracks, p, t, crops.detect(t, box), box,
-                                                                config.min_iou, config.duplicate_distance):
+                                                                config.min_iou, config.duplicate_distance, stats):
                         stats["extended"] += 1
                         continue
-                    elif pose is None and paint and _accept_painted(crops, masks, tracks, p, t, box, config):
+                    elif pose is None and paint and _accept_painted(crops, masks, tracks, p, t, box, config, stats):
                         stats["extended"] += 1  # the person behind, found with the one in front painted out
                         stats["painted"] += 1
                         continue
