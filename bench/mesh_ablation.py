@@ -48,7 +48,7 @@ from anthrotap.mesh.reid import relink_tracks  # noqa: E402
 from anthrotap.mesh.silhouette import mask_pool  # noqa: E402
 from anthrotap.mesh.track import drop_short_tracks, drop_stray_ends, track_people  # noqa: E402
 from anthrotap.synth import SceneConfig, generate_scene, render_scene  # noqa: E402
-from anthrotap.synth.evaluate import align_people, identity_figures  # noqa: E402
+from anthrotap.synth.evaluate import align_people, identity_figures, named_people  # noqa: E402
 
 
 #: added to every scene's seed (``--seed-offset``; bench/mesh_recovery.py's ``--seed-offsets``)
@@ -145,28 +145,14 @@ def exact_inputs(body, names, fps, frames, weights_3d, style):
                       f"{np.median(e):.2f}, share < 4 px {np.mean(e < 4):.3f}, p90 {np.percentile(e, 90):.2f}", flush=True)
 
 
-def _person_names(tracks, scene, km, max_share: float = 0.15) -> list[str]:
+def _person_names(tracks, scene, km) -> list[str]:
     """Per track, a string over frames: the scene person its landmarks name, ``?``, ``-`` or ``.``
     (``identity-steps`` in the module docstring)."""
-    P, T = scene.vertices.shape[:2]
+    T = scene.vertices.shape[1]
     truth = np.stack([project(km.from_vertices(scene.vertices[:, t]), scene.intrinsics)[0] for t in range(T)], 1)
-    height = np.ptp(truth[..., 1], axis=-1)  # (P, T)
-    out = []
-    for p in range(tracks.n_people):
-        chars = []
-        for t in range(T):
-            if not tracks.observed[p, t]:
-                chars.append("-" if tracks.bridged[p, t] else ".")
-                continue
-            xy, ok = tracks.keypoints[p, t][BLAZEPOSE_TO_FIT], tracks.confidence[p, t][BLAZEPOSE_TO_FIT] >= 0.5
-            if ok.sum() < 3:
-                chars.append("?")
-                continue
-            d = np.linalg.norm(xy[ok][None] - truth[:, t][:, ok], axis=-1).mean(-1) / np.maximum(height[:, t], 1.0)
-            g = int(np.argmin(d))
-            chars.append(str(g) if d[g] < max_share else "?")
-        out.append("".join(chars))
-    return out
+    named = named_people(tracks.keypoints, tracks.confidence, tracks.observed, truth)
+    return ["".join(str(g) if g >= 0 else "?" if tracks.observed[p, t] else "-" if tracks.bridged[p, t] else "."
+                    for t, g in enumerate(named[p])) for p in range(tracks.n_people)]
 
 
 def _person_changes(names: list[str]) -> int:

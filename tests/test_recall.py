@@ -9,6 +9,7 @@ from anthrotap.mesh.recall import RecallConfig, recover_missed
 from anthrotap.mesh.silhouette import mask_pool
 from anthrotap.mesh.track import TrackingConfig, drop_stray_ends, track_people
 from anthrotap.synth import SceneConfig, generate_scene, render_scene
+from anthrotap.synth.evaluate import named_people
 from anthrotap.synth.referee import pinhole
 
 
@@ -118,23 +119,6 @@ def leave_and_return(body):
     return video, tracks, masks, truth
 
 
-def _named(tracks, truth, max_share: float = 0.15):
-    """(P_tracks, T) the scene person whose keypoints the track's sure landmarks (confidence >= 0.5)
-    lie nearest, mean distance under ``max_share`` of that person's height; -1 where none or not
-    observed."""
-    from anthrotap.mesh.landmarks import BLAZEPOSE_TO_FIT
-
-    height = np.ptp(truth[..., 1], axis=-1)  # (S, T)
-    out = np.full(tracks.observed.shape, -1)
-    for p, t in zip(*np.nonzero(tracks.observed)):
-        xy, ok = tracks.keypoints[p, t][BLAZEPOSE_TO_FIT], tracks.confidence[p, t][BLAZEPOSE_TO_FIT] >= 0.5
-        if ok.sum() < 3:
-            continue
-        d = np.linalg.norm(xy[ok][None] - truth[:, t][:, ok], axis=-1).mean(-1) / height[:, t]
-        out[p, t] = int(np.argmin(d)) if d.min() < max_share else -1
-    return out
-
-
 def test_a_crop_does_not_take_someone_another_track_holds_in_that_frame(leave_and_return):
     """Where two people cross, a gap's interpolated box (or the box past a track end) overlaps the
     other person, and the crop there finds that person again, who already has a track in the frame:
@@ -142,7 +126,7 @@ def test_a_crop_does_not_take_someone_another_track_holds_in_that_frame(leave_an
     video, tracks, masks, truth = leave_and_return
 
     def taken_twice(out):
-        named = _named(out, truth)
+        named = named_people(out.keypoints, out.confidence, out.observed, truth)
         added = out.observed & ~tracks.observed
         return sum(int(((named[:, t] == named[p, t]) & out.observed[:, t]).sum() > 1)
                    for p, t in zip(*np.nonzero(added)) if named[p, t] >= 0), int(added.sum())

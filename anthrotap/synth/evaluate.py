@@ -12,7 +12,8 @@ from ..pipeline import Annotation
 from .referee import pinhole, rendered_truth
 from .scene import SyntheticScene
 
-__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "align_people", "identity_figures", "ERROR_PX_256"]
+__all__ = ["GroundTruth", "ground_truth_tracks", "label_quality", "align_people", "identity_figures", "named_people",
+           "ERROR_PX_256"]
 
 #: A label is wrong when it is further than this from the truth at the 256-px scale.
 ERROR_PX_256 = 4.0
@@ -215,3 +216,33 @@ def identity_figures(vertices, tracked, scene: SyntheticScene, keypoints_of, min
             "identity_switches": switches, "track_changes": fragments, "tracks_per_person": per_person,
             "mirrored_share": float(np.mean(mirrored)) if mirrored else float("nan"),
             "false_tracks": int(len(set(range(P)) - set(match[match >= 0].tolist())))}
+
+
+def named_people(keypoints, confidence, observed, truth, max_share: float = 0.15, min_confidence: float = 0.5) -> np.ndarray:
+    """Which scene person each tracked observation's landmarks name.
+
+    Parameters
+    ----------
+    keypoints : (P, T, 33, 2) BlazePose landmarks of P tracks, pixels
+    confidence : (P, T, 33)
+    observed : (P, T) bool
+    truth : (S, T, K, 2) each scene person's projected regressor keypoints, named as
+        :data:`anthrotap.mesh.landmarks.FIT_NAMES`
+
+    Returns
+    -------
+    (P, T) int: the scene person whose keypoints the observation's sure landmarks (confidence >=
+    ``min_confidence``, at least 3) lie nearest, mean distance under ``max_share`` of that person's
+    keypoint height; -1 where none, or not observed.
+    """
+    from ..mesh.landmarks import BLAZEPOSE_TO_FIT
+
+    height = np.maximum(np.ptp(truth[..., 1], axis=-1), 1.0)  # (S, T)
+    out = np.full(observed.shape, -1)
+    for p, t in zip(*np.nonzero(observed)):
+        xy, ok = keypoints[p, t][BLAZEPOSE_TO_FIT], confidence[p, t][BLAZEPOSE_TO_FIT] >= min_confidence
+        if ok.sum() < 3:
+            continue
+        d = np.linalg.norm(xy[ok][None] - truth[:, t][:, ok], axis=-1).mean(-1) / height[:, t]
+        out[p, t] = int(np.argmin(d)) if d.min() < max_share else -1
+    return out
