@@ -415,3 +415,28 @@ def test_the_image_outweighs_world_landmarks_that_disagree(body, keypoint_model)
 
     default, old = vertex_error(FitConfig()), vertex_error(FitConfig(weight_3d=0.3))
     assert default < 1.2 and default < 0.85 * old, (default, old)  # measured 0.71 against 0.91 px
+
+
+def test_the_fit_repeats_exactly_on_several_threads(body):
+    """Two fits of the same tracks give the same bits with torch on two threads (a main job run
+    twice gave labels 0.1-0.4% apart: the gradient of the per-track shape, gathered to every frame
+    by indexing, was summed back by index_put's parallel accumulate, in racing order)."""
+    scene = generate_scene(SceneConfig(n_people=2, n_frames=60, seed=4), body)
+    P, T = scene.vertices.shape[:2]
+    model = KeypointModel(body)
+    k3 = np.stack([model.from_vertices(scene.vertices[p]) for p in range(P)])
+    k2, _ = project(k3, scene.intrinsics)
+    world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
+    conf = np.ones(k2.shape[:3], np.float32)
+    rows = np.ones((P, T), bool)
+    rows[1, 40:] = False  # tracks of unequal length: the two threads' halves of the rows share a track
+    config = FitConfig(iterations=30, start_iterations=5, shape_iterations=30)  # the shape's gradient every step
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        fits = [fit_people(k2, conf, world, rows, rows, scene.intrinsics, body, config) for _ in range(3)]
+    finally:
+        torch.set_num_threads(threads)
+    for other in fits[1:]:
+        for name in ("body_pose", "global_orient", "transl", "phenotype", "residual_px"):
+            np.testing.assert_array_equal(getattr(other, name), getattr(fits[0], name), err_msg=name)

@@ -456,7 +456,9 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
                 coeffs_v = coeffs_v.detach() if coeffs_v is not None else None
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
-        bones_posed = model.bone_transforms(pose, rbp[track_t])
+        # index_select, not rbp[track_t]: its gradient is summed by index_add in a fixed order, where
+        # indexing's (index_put's parallel accumulate) adds frames in racing order on several threads
+        bones_posed = model.bone_transforms(pose, rbp.index_select(0, track_t))
         kp3 = model.points(bones_posed, coeffs, transl=transl, global_rotation=R, shape_index=track_t)
         loss = data_loss(kp3, all_rows).sum()
         if sil_terms is not None and it >= sil_terms.config.start * config.iterations:
@@ -478,7 +480,8 @@ def _fit_batch(out: BodyFit, people, kp, conf, wl, observed, span, K: Intrinsics
         R = _exp(delta) @ R_init
         transl = transl_of(R, hip)
         full = _full_pose(pose, bones, J)
-        kp3 = model.keypoints(pose, coeffs, rbp[track_t], transl=transl, global_rotation=R, shape_index=track_t).numpy()
+        kp3 = model.keypoints(pose, coeffs, rbp.index_select(0, track_t), transl=transl, global_rotation=R,
+                               shape_index=track_t).numpy()
         orient = _log(R).numpy()
     proj = np.stack([K.fx * kp3[..., 0] / kp3[..., 2] + K.cx, K.fy * kp3[..., 1] / kp3[..., 2] + K.cy], -1)
     confident = c2d >= config.min_confidence

@@ -281,7 +281,8 @@ class KeypointModel:
         local = torch.cat([E[:, 1:, :, :3] @ D, E[:, 1:, :, 3:]], -1)  # E_c D'_c, (B, A, 4, 4)
         posed = [E[:, :1]]  # per depth of the pruned chain, its slots' poses (parents one level up)
         for level, parent in zip(self._levels, self._parent_in_level):
-            posed.append(posed[-1][:, parent] @ local[:, level - 1])
+            # (index_select: a fixed order for the gradient of parents shared by several children)
+            posed.append(posed[-1].index_select(1, parent) @ local[:, level - 1])
         return torch.cat(posed, 1)[:, self._slot_order]
 
     def from_vertices(self, vertices) -> np.ndarray:
