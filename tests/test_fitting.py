@@ -1,12 +1,14 @@
 """Body keypoints (exact LBS shortcut) and Anny fitting on exact synthetic keypoints."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from anthrotap.mesh.keypoints import KeypointModel
 from anthrotap.camera import project
-from anthrotap.mesh.fit import FitConfig, fit_people, unexplained_tracks
+from anthrotap.mesh.fit import FitConfig, explained_frames, fit_people, unexplained_tracks
 from anthrotap.mesh.landmarks import (BLAZEPOSE_NAMES, BLAZEPOSE_OFFSETS_M, BLAZEPOSE_TO_COCO, BLAZEPOSE_TO_FIT, COCO_FLIP,
                                       COCO_NAMES, FIT_NAMES)
 from anthrotap.synth import SceneConfig, generate_scene
@@ -388,6 +390,38 @@ def test_a_track_no_body_explains_is_told_apart_from_people(body, keypoint_model
     assert not unexplained_tracks(fit, observed, None).any()
     # only observed frames count: a track observed nowhere has no residual and is not named
     assert unexplained_tracks(fit, np.zeros_like(observed), 0.05).tolist() == [False, False, False]
+
+
+def test_a_track_partly_unexplained_keeps_the_run_a_body_explains(body, keypoint_model):
+    """A track whose first 14 frames hold landmarks under the wrong names (strewn over the person in
+    front, as in the 30 fps crossing, seed 8) and, after a 3-frame gap, 13 frames of the person's
+    exact keypoints: over the whole track the median residual is beyond the limit, so the whole-track
+    rule drops it all; kept by runs, the person's 13 frames stay and the strewn ones go. A run
+    shorter than ``min_run`` goes too."""
+    scene = generate_scene(SceneConfig(n_people=1, n_frames=30, seed=4), body)
+    T = scene.vertices.shape[1]
+    k3 = keypoint_model.from_vertices(scene.vertices[0])[None]
+    shuffle = np.random.default_rng(3).permutation(len(FIT_NAMES))
+    k3[:, :14] = k3[:, :14, shuffle]
+    k2, _ = project(k3, scene.intrinsics)
+    world = k3 - k3[:, :, [FIT_NAMES.index("left_hip"), FIT_NAMES.index("right_hip")]].mean(2, keepdims=True)
+    conf = np.ones(k2.shape[:3], np.float32)
+    observed = np.ones((1, T), bool)
+    observed[0, 14:17] = False  # the gap
+    k2[0, 14:17], conf[0, 14:17] = np.nan, 0.0
+    span = np.ones((1, T), bool)
+    fit = fit_people(k2, conf, world, observed, span, scene.intrinsics, body)
+    limit = FitConfig().max_track_residual
+    assert unexplained_tracks(fit, observed, limit).tolist() == [True]
+    assert not explained_frames(fit, observed, span, limit).any()  # the whole-track rule
+    keep = explained_frames(fit, observed, span, limit, FitConfig().explained_run_frames)
+    assert keep[0].tolist() == [False] * 17 + [True] * 13
+    assert not explained_frames(fit, observed, span, limit, 14).any()  # 13 frames: too short a run
+    # a track within the limit keeps its whole span, gaps included
+    tail = dataclasses.replace(fit, relative_residual=fit.relative_residual[:, 17:])
+    tail_obs = observed[:, 17:].copy()
+    tail_obs[0, 5] = False  # a bridged frame inside
+    assert explained_frames(tail, tail_obs, span[:, 17:], limit, 10).all()
 
 
 def test_the_image_outweighs_world_landmarks_that_disagree(body, keypoint_model):

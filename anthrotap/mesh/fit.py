@@ -43,7 +43,7 @@ from .keypoints import KeypointModel
 from ..camera import Intrinsics
 from .landmarks import BLAZEPOSE_OFFSETS_M, FIT_NAMES
 
-__all__ = ["FitConfig", "BodyFit", "fit_people", "unexplained_tracks", "POSE_STD"]
+__all__ = ["FitConfig", "BodyFit", "fit_people", "unexplained_tracks", "explained_frames", "POSE_STD"]
 
 
 #: Standard deviation (rad) of the pose prior per optimised bone; other bones stay at rest.
@@ -93,9 +93,15 @@ class FitConfig(BaseModel):
     max_residual: float = Field(0.08, gt=0, description="flag frames whose mean error exceeds this share of the box height")
     max_track_residual: float | None = Field(
         0.05, gt=0, description="a track whose median relative residual over its observed frames exceeds this is "
-        "dropped as a whole (not a body: landmarks on foliage, a trunk, beside a person); None keeps every track. "
+        "dropped (not a body: landmarks on foliage, a trunk, beside a person), but for the runs a body explains "
+        "(explained_run_frames); None keeps every track. "
         "Tracks of rendered and real people measure 0.012-0.035, tracks on things 0.058-0.215 (docs/mesh_recovery.md, "
         "'2026-12-18, tracks no body explains')", examples=[None, 0.08])
+    explained_run_frames: int | None = Field(10, ge=1, description=(
+        "a track over max_track_residual keeps its runs between gaps (observed frames with no unobserved frame "
+        "among them) of at least this many observed frames whose own median is within max_track_residual: a "
+        "person's track joined to landmarks strewn over the person in front keeps the person's run; None drops "
+        "such a track as a whole"))
     batch_people: int = Field(8, ge=1, description="tracks optimised together")
     keypoint_offsets: tuple[str, ...] = Field(
         (), description="keypoints fitted where BlazePose puts them on a body rather than where Anny's COCO regressor "
@@ -148,6 +154,30 @@ def unexplained_tracks(fit: BodyFit, observed, max_residual: float | None) -> np
         r = r[np.isfinite(r)]
         out[p] = len(r) > 0 and float(np.median(r)) > max_residual
     return out
+
+
+def explained_frames(fit: BodyFit, observed, span, max_residual: float | None,
+                     min_run: int | None = None) -> np.ndarray:
+    """(P, T) bool: the frames of ``span`` (P, T) to keep after the unexplained-track test.
+
+    A track within ``max_residual`` (:func:`unexplained_tracks`) keeps its whole span. One over it
+    keeps, with ``min_run``, each of its runs of consecutive observed frames (``observed`` (P, T))
+    that holds at least ``min_run`` frames and whose own median ``relative_residual`` is within
+    ``max_residual``; the rest of it (other runs, the gaps) is dropped. Without ``min_run`` it is
+    dropped whole. A track left with no frame is one no body explains."""
+    observed, span = np.asarray(observed, bool), np.asarray(span, bool)
+    keep = span.copy()
+    for p in np.flatnonzero(unexplained_tracks(fit, observed, max_residual)):
+        keep[p] = False
+        if min_run is None:
+            continue
+        frames = np.flatnonzero(observed[p])
+        for run in np.split(frames, np.flatnonzero(np.diff(frames) > 1) + 1):
+            r = fit.relative_residual[p, run]
+            r = r[np.isfinite(r)]
+            if len(run) >= min_run and len(r) and float(np.median(r)) <= max_residual:
+                keep[p, run] = True
+    return keep
 
 
 def _rot_y(angle: float) -> np.ndarray:

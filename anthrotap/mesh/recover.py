@@ -12,7 +12,7 @@ Backends (``MeshRecoveryConfig.backend``):
   (:func:`anthrotap.synth.oracle_meshes`), for benchmarks; pass the scene to :func:`recover_meshes`.
 """
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
@@ -24,7 +24,7 @@ from ..body import BodyModel, load_body_model
 from ..camera import Intrinsics
 from .detect import DetectionConfig, Detections, detect_people
 from ..errors import InputError
-from .fit import BodyFit, FitConfig, fit_people, unexplained_tracks
+from .fit import BodyFit, FitConfig, explained_frames, fit_people
 from .hmr_import import HmrResults, load_hmr_npz
 from .landmarks import BLAZEPOSE_TO_FIT
 from .orientation import OrientationConfig, repair_left_right
@@ -223,13 +223,26 @@ def recover_meshes(frames, fps: float, config: MeshRecoveryConfig | None = None,
     fit = fit_people(tracks.keypoints[:, :, sel], tracks.confidence[:, :, sel], tracks.world[:, :, sel],
                      tracks.observed, tracks.span if config.bridge_gaps else tracks.observed, K, body,
                      config.fitting.at_rate(fps), silhouettes, config.silhouette)
-    unexplained = unexplained_tracks(fit, tracks.observed, config.fitting.max_track_residual)
-    if unexplained.any():  # tracks no body explains: not people (foliage, a trunk, beside someone)
+    # tracks no body explains: not people (foliage, a trunk, beside someone); a track partly so
+    # keeps its runs the body explains
+    keep = explained_frames(fit, tracks.observed, tracks.span, config.fitting.max_track_residual,
+                            config.fitting.explained_run_frames)
+    cut = (tracks.span & ~keep).any(-1)  # (P,) tracks that lose frames
+    unexplained = cut & ~keep.any(-1)
+    partly = int((cut & ~unexplained).sum())
+    if cut.any():
+        tracks = PersonTracks(tracks.keypoints, tracks.confidence, tracks.world, tracks.observed & keep,
+                              tracks.bridged & keep)
+        fit = replace(fit, fitted=fit.fitted & keep, flagged=fit.flagged & keep,
+                      residual_px=np.where(keep, fit.residual_px, np.nan),
+                      relative_residual=np.where(keep, fit.relative_residual, np.nan))
+    if unexplained.any():
         tracks = tracks.select(~unexplained)
         fit = BodyFit(**{f.name: getattr(fit, f.name)[~unexplained] for f in fields(BodyFit)})
     stats = {"detected_per_frame": det.count.tolist(), "stray_ends_dropped": stray, "reid": reid_stats,
              "recall": recall_stats,
              "orientation": orientation_stats, "unexplained_tracks": int(unexplained.sum()),
+             "partly_unexplained_tracks": partly,
              "flagged_frames": int(fit.flagged.sum()), "fitted_frames": int(fit.fitted.sum()),
              "silhouette_frames": int(silhouettes.ok.sum()) if silhouettes is not None else 0}
     return meshes_from_fit(tracks, fit, K, body, config.bridge_gaps, stats)
