@@ -17,11 +17,20 @@
   unnamed); prints per step the person changes along the tracks (consecutive named
   observations of one track naming different people) and, with ``--strings``, each track's
   frames (a digit: the person; ``?``: unnamed; ``-``: bridged; ``.``: not in the track).
+- ``landmark-error``: the whole default stage; for each fitted person-frame matched to a scene
+  person, the detection whose hip centre lies nearest the fitted body's (within a third of its
+  height) gives the landmarks the fit saw. Prints medians over the confident keypoints
+  (confidence >= 0.5), at the 256-px scale of the label figures (x by 256 / W, y by 256 / H):
+  fitted keypoints to those landmarks (how closely the fit follows them), the landmarks to the
+  true keypoints (the regressor's keypoints of the rendered body: how far off BlazePose's input
+  is), and fitted to true keypoints; and the landmarks' mean vertical offset from the truth per
+  keypoint (negative: higher in the image).
 
     .venv/bin/python bench/mesh_ablation.py silhouettes --fps 10 --scenes "1p" "2p crossing" --weights 5
     .venv/bin/python bench/mesh_ablation.py tiles --fps 10 --scenes "crowd 6 small" --every 4 8 12
     .venv/bin/python bench/mesh_ablation.py exact-inputs --fps 30 --scenes "1p" --weights-3d 0.3 0.03 --style person
     .venv/bin/python bench/mesh_ablation.py identity-steps --fps 10 --scenes "crowd 6 line-up" --strings
+    .venv/bin/python bench/mesh_ablation.py landmark-error --fps 30 --scenes "1p"
 """
 
 import argparse
@@ -187,9 +196,50 @@ def identity_steps(body, names, fps, frames, strings: bool, settings: dict):
                     print(f"    {line}")
 
 
+def landmark_error(body, names, fps, frames):
+    from anthrotap.mesh.landmarks import FIT_NAMES
+
+    km = KeypointModel(body)
+    for name in names:
+        scene, video = _scene(body, name, fps, frames)
+        config = MeshRecoveryConfig()
+        masks = mask_pool(config.silhouette)
+        det = detect_people(video, fps, config.detection, masks)
+        det.masks = masks
+        m = recover_meshes(video, fps, config, scene.intrinsics, body, detections=det)
+        verts, tracked, matches = align_people(m.vertices, m.tracked, scene)
+        scale = np.array([256.0 / scene.config.width, 256.0 / scene.config.height])
+        follow, off, fit_off, dy = [], [], [], []
+        for _, g in matches:  # aligned: row g is scene person g
+            for t in np.flatnonzero(tracked[g]):
+                truth = project(km.from_vertices(scene.vertices[g, t][None])[0], scene.intrinsics)[0]
+                fitted = project(km.from_vertices(np.asarray(verts[g, t])[None])[0], scene.intrinsics)[0]
+                if not det.count[t]:
+                    continue
+                hips = np.nanmean(det.keypoints[t, :det.count[t]][:, [23, 24]], 1)  # (M, 2)
+                dist = np.linalg.norm(hips - fitted[[11, 12]].mean(0), axis=-1)
+                j = int(np.nanargmin(dist)) if np.isfinite(dist).any() else -1
+                if j < 0 or dist[j] > np.ptp(fitted[:, 1]) / 3:
+                    continue
+                lm, sure = det.keypoints[t, j][BLAZEPOSE_TO_FIT], det.confidence[t, j][BLAZEPOSE_TO_FIT] >= 0.5
+                follow.append(np.linalg.norm((fitted - lm) * scale, axis=-1)[sure])
+                off.append(np.linalg.norm((lm - truth) * scale, axis=-1)[sure])
+                fit_off.append(np.linalg.norm((fitted - truth) * scale, axis=-1)[sure])
+                dy.append(np.where(sure, (lm[:, 1] - truth[:, 1]) * scale[1], np.nan))
+        if not follow:
+            print(f"{name} {fps:g} fps: no fitted person-frame matched", flush=True)
+            continue
+        dy = np.nanmean(np.stack(dy), 0)
+        print(f"{name} {fps:g} fps ({len(follow)} person-frames): median px at 256, fitted to landmarks "
+              f"{np.median(np.concatenate(follow)):.2f}, landmarks to truth {np.median(np.concatenate(off)):.2f}, "
+              f"fitted to truth {np.median(np.concatenate(fit_off)):.2f}; landmarks' mean vertical offset: "
+              + ", ".join(f"{n} {v:+.1f}" for n, v in zip(FIT_NAMES, dy)), flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("what", choices=["silhouettes", "tiles", "exact-inputs", "identity-steps"])
+    parser.add_argument("what", choices=["silhouettes", "tiles", "exact-inputs", "identity-steps",
+                                             "landmark-error"])
     parser.add_argument("--fps", type=float, default=10.0)
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--scenes", nargs="+", default=["1p"], choices=list(SCENES))
@@ -213,6 +263,8 @@ def main():
         tiles(body, args.scenes, args.fps, args.frames, args.every)
     elif args.what == "exact-inputs":
         exact_inputs(body, args.scenes, args.fps, args.frames, args.weights_3d, args.style)
+    elif args.what == "landmark-error":
+        landmark_error(body, args.scenes, args.fps, args.frames)
     else:
         identity_steps(body, args.scenes, args.fps, args.frames, args.strings, args.mesh_settings)
 
