@@ -19,7 +19,9 @@
   frames (a digit: the person; ``?``: unnamed; ``-``: bridged; ``.``: not in the track).
 - ``landmark-error``: the whole default stage; for each fitted person-frame matched to a scene
   person, the detection whose hip centre lies nearest the fitted body's (within a third of its
-  height) gives the landmarks the fit saw. Prints medians over the confident keypoints
+  height) stands for the landmarks the fit saw (the detection pass's: frames that only crop
+  re-runs filled are compared with whatever detection is near, and left-right repairs are not
+  applied). Prints medians over the confident keypoints
   (confidence >= 0.5), at the 256-px scale of the label figures (x by 256 / W, y by 256 / H):
   fitted keypoints to those landmarks (how closely the fit follows them), the landmarks to the
   true keypoints (the regressor's keypoints of the rendered body: how far off BlazePose's input
