@@ -213,11 +213,12 @@ def landmark_error(body, names, fps, frames):
         scale = np.array([256.0 / scene.config.width, 256.0 / scene.config.height])
         follow, off, fit_off, dy = [], [], [], []
         for _, g in matches:  # aligned: row g is scene person g
-            for t in np.flatnonzero(tracked[g]):
-                truth = project(km.from_vertices(scene.vertices[g, t][None])[0], scene.intrinsics)[0]
-                fitted = project(km.from_vertices(np.asarray(verts[g, t])[None])[0], scene.intrinsics)[0]
-                if not det.count[t]:
-                    continue
+            frames_g = np.flatnonzero(tracked[g] & (det.count > 0))
+            if not len(frames_g):
+                continue
+            true_kp = project(km.from_vertices(scene.vertices[g, frames_g]), scene.intrinsics)[0]  # (n, K, 2)
+            fitted_kp = project(km.from_vertices(np.asarray(verts[g, frames_g])), scene.intrinsics)[0]
+            for t, truth, fitted in zip(frames_g, true_kp, fitted_kp):
                 hips = np.nanmean(det.keypoints[t, :det.count[t]][:, [23, 24]], 1)  # (M, 2)
                 dist = np.linalg.norm(hips - fitted[[11, 12]].mean(0), axis=-1)
                 j = int(np.nanargmin(dist)) if np.isfinite(dist).any() else -1
